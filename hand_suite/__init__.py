@@ -1,0 +1,61 @@
+"""hand_suite: a dm_control suite extension with a tendon-driven hand rolling a ball.
+
+Mirrors `dm_control.suite`:
+
+    import hand_suite
+    env = hand_suite.load('hand', 'roll', task_kwargs={'sensing': 'force', 'random': 0})
+
+Components for composing variants in code: `hand_suite.finger`, `.hand`,
+`.ball`, `.tasks`.
+"""
+
+import os
+
+# Without a display, render headless through EGL rather than fail in GLFW
+# (dm_control picks its rendering backend when it is first imported).
+if 'DISPLAY' not in os.environ:
+  os.environ.setdefault('MUJOCO_GL', 'egl')
+
+# pylint: disable=g-import-not-at-top,wrong-import-position
+from hand_suite import ball
+from hand_suite import finger
+from hand_suite import hand
+from hand_suite import tasks
+
+DOMAIN = 'hand'
+SENSING_LEVELS = tasks.SENSING_LEVELS
+ALL_TASKS = tuple((DOMAIN, name) for name in tasks.SUITE)
+TASKS_BY_DOMAIN = {DOMAIN: tuple(tasks.SUITE)}
+
+__all__ = ('ALL_TASKS', 'SENSING_LEVELS', 'TASKS_BY_DOMAIN', 'load', 'ball',
+           'finger', 'hand', 'tasks')
+
+
+def load(domain_name, task_name, task_kwargs=None, environment_kwargs=None):
+  """Returns an environment from this suite, like `dm_control.suite.load`.
+
+  Args:
+    domain_name: 'hand'.
+    task_name: 'roll' or 'roll_spring'.
+    task_kwargs: optional dict for the task factory: `sensing` (one of
+      `SENSING_LEVELS`, default 'none') and `random` (seed or RandomState).
+    environment_kwargs: optional dict of `composer.Environment` arguments.
+
+  Returns:
+    A `tasks.HandEnvironment` (a `composer.Environment`, a `dm_env.Environment`).
+
+  Raises:
+    ValueError: for an unknown domain, task or sensing level, or an unknown
+      task keyword argument.
+  """
+  if domain_name != DOMAIN:
+    raise ValueError(f'unknown domain {domain_name!r}; valid domains: {DOMAIN!r}')
+  if task_name not in tasks.SUITE:
+    raise ValueError(f'unknown task {task_name!r} in domain {DOMAIN!r}; valid '
+                     f'tasks: {", ".join(tasks.SUITE)}')
+  task_kwargs = dict(task_kwargs or {})
+  unknown = set(task_kwargs) - {'sensing', 'random'}
+  if unknown:
+    raise ValueError(f'unknown task_kwargs {sorted(unknown)}; valid: sensing, random')
+  return tasks.SUITE[task_name](environment_kwargs=environment_kwargs,
+                                **task_kwargs)

@@ -1,0 +1,328 @@
+"""The rolling tasks: turn the ball about +Y with a tendon-driven hand.
+
+Task 1, `roll`: the ball's hinge is free. Task 2, `roll_spring`: the hinge
+carries a torsional spring of stiffness 30000 N*m/rad (the paper's value).
+Both are one `Roll` task class with different arguments; the sensing level
+(`none`, `touch`, `force`) only adds tactile observables.
+
+Episode: 10 s, 1000 control steps of 0.01 s, each 5 physics steps of 0.002 s.
+The episode ends only at the time limit, with discount 1 (a time-limit end: a
+learner should bootstrap).
+
+Reward per step: the ball's rotation about +Y during the step divided by the
+control timestep (rad/s), as in the authors' code. The return is therefore
+100 x the radians rotated in the trial.
+
+Initial state (as in the authors' setup): every joint of the hand and the
+ball starts at its rest position (fingers straight down, ball centred, angle
+0) plus a uniform draw in [-0.1, 0.1] (rad for hinges, m for slides), clipped
+to the joint ranges; velocities and muscle activations start at 0. All draws
+come from the environment's `random_state`.
+
+Actions: 9 muscle activations in [0, 1] in `hand.Hand` actuator order. Values
+outside [0, 1] are clipped (documented behaviour); an action of the wrong
+shape or with NaN/inf raises `ValueError`.
+"""
+
+from dm_control import composer
+from dm_control.composer.observation import observable as observable_lib
+from dm_control.rl import control
+from dm_control.utils import containers
+import dm_env
+import numpy as np
+
+from hand_suite import ball as ball_lib
+from hand_suite import hand as hand_lib
+
+CONTROL_TIMESTEP = 0.01      # s (authors' code)
+PHYSICS_TIMESTEP = 0.002     # s (authors' model)
+TIME_LIMIT = 10.0            # s, one trial (paper)
+BALL_POS = (0.5, 0.5, 1.65)  # m, ball rest position (authors' model)
+SPRING_STIFFNESS = 30000.0   # N*m/rad, Task 2 (paper)
+INIT_NOISE = 0.1             # rad or m, half-width of the initial draw (authors' code)
+GRAVITY = (0.0, 0.0, -9.8)   # m/s^2 (authors' model)
+SENSING_LEVELS = ('none', 'touch', 'force')
+
+SUITE = containers.TaggedTasks()
+
+
+@SUITE.add('benchmarking')
+def roll(sensing='none', random=None, environment_kwargs=None):
+  """Task 1: roll a free ball about +Y."""
+  task = Roll(sensing=sensing)
+  return make_environment(task, random, environment_kwargs)
+
+
+@SUITE.add('benchmarking')
+def roll_spring(sensing='none', random=None, environment_kwargs=None):
+  """Task 2: roll the ball against a torsional spring of 30000 N*m/rad."""
+  task = Roll(sensing=sensing, ball=ball_lib.Ball(stiffness=SPRING_STIFFNESS))
+  return make_environment(task, random, environment_kwargs)
+
+
+def make_environment(task, random=None, environment_kwargs=None):
+  """Wraps a `Roll` task in a `HandEnvironment`.
+
+  Args:
+    task: a `Roll` (or any composer.Task).
+    random: seed (int), `np.random.RandomState` or None.
+    environment_kwargs: extra keyword arguments for `composer.Environment`.
+
+  Returns:
+    A `HandEnvironment`.
+  """
+  kwargs = dict(recompile_mjcf_every_episode=False,
+                strip_singleton_obs_buffer_dim=True)
+  kwargs.update(environment_kwargs or {})
+  return HandEnvironment(task, random_state=random, **kwargs)
+
+
+class Roll(composer.Task):
+  """Roll the ball about +Y; the sensing level picks the tactile observables."""
+
+  def __init__(self, sensing='none', hand=None, ball=None, ball_pos=BALL_POS,
+               control_timestep=CONTROL_TIMESTEP,
+               physics_timestep=PHYSICS_TIMESTEP, time_limit=TIME_LIMIT,
+               init_noise=INIT_NOISE):
+    """Builds the task.
+
+    Args:
+      sensing: one of `SENSING_LEVELS`: 'none' (proprioception and ball state
+        only), 'touch' (adds one normal-force reading per fingertip, shape
+        (1,)), 'force' (adds one 3D force per fingertip, shape (3,)).
+      hand: a `hand.Hand`; a default one if None.
+      ball: a `ball.Ball`; a default one (no spring) if None.
+      ball_pos: rest position of the ball centre (m).
+      control_timestep: agent step (s).
+      physics_timestep: MuJoCo step (s); must divide `control_timestep`.
+      time_limit: episode length (s).
+      init_noise: half-width of the uniform initial draw around rest (rad/m).
+
+    Raises:
+      ValueError: for an unknown sensing level.
+    """
+    if sensing not in SENSING_LEVELS:
+      raise ValueError(f'unknown sensing level {sensing!r}; valid levels: '
+                       f'{", ".join(SENSING_LEVELS)}')
+    self._sensing = sensing
+    self._arena = composer.Arena(name='arena')
+    model = self._arena.mjcf_model
+    # The authors used MuJoCo's defaults with the Newton solver: pyramidal
+    # friction cones and no noslip pass (Composer's arena turns both on).
+    model.option.set_attributes(gravity=GRAVITY, solver='Newton',
+                                cone='pyramidal', noslip_iterations=0)
+    getattr(model.visual, 'global').set_attributes(offwidth=1280, offheight=960)
+    model.worldbody.add('light', pos=(0.5, -3, 5), dir=(0, 0.5, -1),
+                        directional=True, diffuse=(0.6, 0.6, 0.6))
+    model.worldbody.add('camera', name='front', pos=(0.5, -2.8, 1.9),
+                        xyaxes=(1, 0, 0, 0, 0, 1), fovy=45)
+    model.asset.add('texture', name='sky', type='skybox', builtin='gradient',
+                    rgb1=(0.4, 0.5, 0.6), rgb2=(0.05, 0.05, 0.1),
+                    width=128, height=128)
+    self._hand = hand if hand is not None else hand_lib.Hand()
+    self._ball = ball if ball is not None else ball_lib.Ball()
+    self._arena.attach(self._hand)
+    self._arena.attach(self._ball).pos = ball_pos
+
+    for finger in self._hand.fingers:
+      obs = finger.observables
+      obs.joint_positions.enabled = True
+      obs.joint_velocities.enabled = True
+      obs.touch.enabled = sensing == 'touch'
+      obs.force.enabled = sensing == 'force'
+    for name in ('position', 'velocity', 'angle', 'angular_velocity'):
+      getattr(self._ball.observables, name).enabled = True
+
+    self.set_timesteps(control_timestep=control_timestep,
+                       physics_timestep=physics_timestep)
+    self._step_limit = int(round(time_limit / control_timestep))
+    if not np.isclose(self._step_limit * control_timestep, time_limit):
+      raise ValueError(f'time_limit {time_limit} is not a multiple of the '
+                       f'control timestep {control_timestep}')
+    self._time_limit = time_limit
+    self._init_noise = init_noise
+    self._steps = 0
+    self._prev_angle = 0.0
+    self._hinge_qpos = None
+    self._ctrl = None
+
+  @property
+  def root_entity(self):
+    return self._arena
+
+  @property
+  def hand(self):
+    return self._hand
+
+  @property
+  def ball(self):
+    return self._ball
+
+  @property
+  def sensing(self):
+    return self._sensing
+
+  @property
+  def time_limit(self):
+    """Episode length, s."""
+    return self._time_limit
+
+  @property
+  def step_limit(self):
+    """Control steps per episode."""
+    return self._step_limit
+
+  def action_spec(self, physics):
+    names = [physics.bind(a).element_id for a in self._hand.actuators]
+    if names != list(range(len(names))):
+      raise RuntimeError('hand actuators are not the first in the model')
+    return super().action_spec(physics)
+
+  def after_compile(self, physics, random_state):
+    del random_state
+    self._hinge_qpos = int(physics.bind(self._ball.hinge).qposadr)
+    ids = physics.bind(self._hand.actuators).element_id
+    self._ctrl = np.asarray(ids, dtype=np.intp)
+
+  def initialize_episode(self, physics, random_state):
+    for joints in (self._hand.joints, self._ball.joints):
+      bound = physics.bind(joints)
+      qpos = random_state.uniform(-self._init_noise, self._init_noise,
+                                  size=len(joints))
+      limited = np.asarray(bound.limited, dtype=bool)
+      lo, hi = bound.range[:, 0], bound.range[:, 1]
+      bound.qpos = np.where(limited, np.clip(qpos, lo, hi), qpos)
+      bound.qvel = 0.0
+    self._steps = 0
+    self._prev_angle = float(physics.data.qpos[self._hinge_qpos])
+
+  def before_step(self, physics, action, random_state):
+    del random_state
+    action = _check_action(action, len(self._ctrl))
+    physics.data.ctrl[self._ctrl] = action
+    self._prev_angle = float(physics.data.qpos[self._hinge_qpos])
+
+  def after_step(self, physics, random_state):
+    del random_state
+    self._steps += 1
+
+  def get_reward(self, physics):
+    """Rotation about +Y during the last control step / control timestep, rad/s."""
+    angle = physics.data.qpos[self._hinge_qpos]
+    return float((angle - self._prev_angle) / self.control_timestep)
+
+  def should_terminate_episode(self, physics):
+    """Ends the episode after exactly `step_limit` control steps."""
+    del physics
+    return self._steps >= self._step_limit
+
+  def get_discount(self, physics):
+    del physics
+    return 1.0
+
+
+def _check_action(action, size):
+  """Validates an action; returns it as float64, clipped to [0, 1]."""
+  action = np.asarray(action, dtype=np.float64)
+  if action.shape != (size,):
+    raise ValueError(f'action must have shape ({size},) (one activation per '
+                     f'muscle), got shape {action.shape}')
+  if not np.isfinite(action).all():
+    raise ValueError(f'action contains NaN or inf: {action}')
+  return np.clip(action, 0.0, 1.0)
+
+
+class HandEnvironment(composer.Environment):
+  """A `composer.Environment` that runs each control step in one MuJoCo call.
+
+  Composer calls Python hooks, `Physics.step` and the observation updater once
+  per physics substep. When the task and its entities have no substep hooks and
+  every enabled observable is a plain `MJCFFeature` of joint positions,
+  velocities or sensor data (true of every `hand_suite` task), this class
+  steps MuJoCo `n_sub_steps` times in one call and reads the observations by
+  precomputed index. The result is the same as Composer's own loop (tested);
+  otherwise it falls back to `composer.Environment.step`.
+
+  Raises `dm_control.rl.control.PhysicsError` (with the MuJoCo warning and the
+  simulation time) when the physics diverges, instead of returning NaN.
+  """
+
+  def __init__(self, task, *args, fast_step=True, **kwargs):
+    super().__init__(task, *args, **kwargs)
+    self._fast_step = fast_step
+    self._readers = None
+
+  def reset(self):
+    timestep = super().reset()
+    self._readers = self._make_readers() if self._fast_step else None
+    return timestep
+
+  def step(self, action):
+    if self._readers is None or self._reset_next_step:
+      return self._checked(super().step, action)
+    self._hooks.before_step(self._physics_proxy, action, self._random_state)
+    self._checked(self._physics.step, self._n_sub_steps)
+    self._hooks.after_step(self._physics_proxy, self._random_state)
+    task, physics = self._task, self._physics_proxy
+    reward = task.get_reward(physics)
+    discount = task.get_discount(physics)
+    obs = {key: array[index] for key, array, index in self._readers}
+    if task.should_terminate_episode(physics):
+      self._reset_next_step = True
+      return dm_env.TimeStep(dm_env.StepType.LAST, reward, discount, obs)
+    return dm_env.TimeStep(dm_env.StepType.MID, reward, discount, obs)
+
+  def _checked(self, fn, *args):
+    try:
+      return fn(*args)
+    except control.PhysicsError as e:
+      raise control.PhysicsError(
+          f'the simulation diverged at t={self._physics.time():.3f} s ({e}); '
+          'the episode cannot go on, call reset()') from e
+
+  def _make_readers(self):
+    """(key, data array, index) per observation, or None if not possible."""
+    task = self._task
+    for name in ('before_substep', 'after_substep'):
+      if getattr(type(task), name) is not getattr(composer.Task, name):
+        return None
+      if getattr(self._hooks, '_' + name).entity_hooks:
+        return None
+      if getattr(self._hooks, '_' + name).extra_hooks:
+        return None
+    physics = self._physics
+    observables = task.observables
+    readers = []
+    for key in self.observation_spec():
+      index = _feature_index(physics, observables.get(key))
+      if index is None:
+        return None
+      field, idx = index
+      readers.append((key, getattr(physics.data, field), idx))
+    return readers
+
+
+def _feature_index(physics, obs):
+  """(data field, flat index) read by an `MJCFFeature`, or None if unsupported."""
+  if not isinstance(obs, observable_lib.MJCFFeature):
+    return None
+  # pylint: disable=protected-access
+  if (obs._index is not None or obs.corruptor is not None
+      or obs.aggregator is not None or obs.update_interval != 1
+      or obs.delay not in (None, 0) or obs.buffer_size not in (None, 1)):
+    return None
+  kind, element = obs._kind, obs._mjcf_element
+  # pylint: enable=protected-access
+  elements = list(element) if isinstance(element, (list, tuple)) else [element]
+  bound = physics.bind(elements)
+  if kind in ('qpos', 'qvel'):
+    if any(e.tag != 'joint' or e.type not in (None, 'hinge', 'slide')
+           for e in elements):
+      return None
+    adr = bound.qposadr if kind == 'qpos' else bound.dofadr
+    return kind, np.asarray(adr, dtype=np.intp).reshape(-1)
+  if kind == 'sensordata':
+    adr = np.asarray(bound.adr, dtype=np.intp).reshape(-1)
+    dim = np.asarray(bound.dim, dtype=np.intp).reshape(-1)
+    return kind, np.concatenate([np.arange(a, a + d) for a, d in zip(adr, dim)])
+  return None
