@@ -251,6 +251,13 @@ class HandEnvironment(composer.Environment):
     super().__init__(task, *args, **kwargs)
     self._fast_step = fast_step
     self._readers = None
+    # Composer compiles the model in __init__ and again at the first reset, in
+    # case `initialize_episode_mjcf` hooks edit the MJCF. Without such hooks the
+    # second compile (~0.7 s, with the muscle length ranges) is wasted, and it
+    # would invalidate `env.physics` handles taken before the first reset.
+    if (type(task).initialize_episode_mjcf is composer.Task.initialize_episode_mjcf
+        and not self._hooks._initialize_episode_mjcf.entity_hooks):  # pylint: disable=protected-access
+      self._mjcf_never_compiled = False
 
   def reset(self):
     timestep = super().reset()

@@ -1,0 +1,398 @@
+"""Statistics for comparing Monte Carlo runs of the sensing levels.
+
+Pure numpy / scipy functions, no I/O. Every bootstrap takes an explicit
+``rng`` (a ``numpy.random.Generator`` or an integer seed) so that figures and
+tables regenerate bit-for-bit from the same raw files.
+
+References:
+  Efron, B. and Tibshirani, R. J. (1993). An Introduction to the Bootstrap.
+    Chapman & Hall. (percentile bootstrap interval, ch. 13)
+  Agarwal, R., Schwarzer, M., Castro, P. S., Courville, A. and Bellemare, M. G.
+    (2021). Deep reinforcement learning at the edge of the statistical
+    precipice. NeurIPS. (interquartile mean, stratified bootstrap,
+    probability of improvement; the `rliable` library)
+  Student (1908). The probable error of a mean. Biometrika 6(1).
+  Welch, B. L. (1947). The generalization of "Student's" problem when several
+    different population variances are involved. Biometrika 34(1/2).
+  Holm, S. (1979). A simple sequentially rejective multiple test procedure.
+    Scandinavian Journal of Statistics 6(2).
+  Hedges, L. V. (1981). Distribution theory for Glass's estimator of effect
+    size and related estimators. Journal of Educational Statistics 6(2).
+"""
+
+from typing import Callable, Sequence, Tuple, Union
+
+import numpy as np
+from scipy import special
+from scipy import stats as scipy_stats
+
+RngLike = Union[None, int, np.random.Generator]
+
+DEFAULT_CONFIDENCE = 0.95
+DEFAULT_RESAMPLES = 10_000
+
+
+def _rng(rng: RngLike) -> np.random.Generator:
+  if isinstance(rng, np.random.Generator):
+    return rng
+  return np.random.default_rng(rng)
+
+
+def _as_1d(x, name: str = 'x') -> np.ndarray:
+  arr = np.asarray(x, dtype=np.float64)
+  if arr.ndim != 1:
+    raise ValueError(f'{name} must be one-dimensional, got shape {arr.shape}')
+  if arr.size == 0:
+    raise ValueError(f'{name} is empty')
+  if not np.all(np.isfinite(arr)):
+    raise ValueError(f'{name} contains NaN or infinite values')
+  return arr
+
+
+def _check_confidence(confidence: float) -> None:
+  if not 0.0 < confidence < 1.0:
+    raise ValueError(f'confidence must be in (0, 1), got {confidence}')
+
+
+def _percentile_interval(boot: np.ndarray, confidence: float,
+                         axis: int = 0) -> Tuple[np.ndarray, np.ndarray]:
+  alpha = 1.0 - confidence
+  lo, hi = np.quantile(boot, [alpha / 2, 1.0 - alpha / 2], axis=axis)
+  return lo, hi
+
+
+def bootstrap_ci_mean(x: Sequence[float],
+                      confidence: float = DEFAULT_CONFIDENCE,
+                      n_resamples: int = DEFAULT_RESAMPLES,
+                      rng: RngLike = 0) -> Tuple[float, float]:
+  """Percentile bootstrap confidence interval of the mean.
+
+  Resamples the values with replacement ``n_resamples`` times and returns the
+  (1 - confidence) / 2 and (1 + confidence) / 2 quantiles of the resampled
+  means (Efron & Tibshirani 1993, ch. 13).
+
+  Args:
+    x: One-dimensional sample, finite values.
+    confidence: Coverage of the interval, in (0, 1).
+    n_resamples: Number of bootstrap resamples (>= 1).
+    rng: A numpy Generator or an integer seed.
+
+  Returns:
+    (low, high) bounds of the interval.
+
+  Raises:
+    ValueError: If ``x`` is empty, not 1-D or not finite, or the confidence
+      or the number of resamples is out of range.
+  """
+  x = _as_1d(x)
+  lo, hi = bootstrap_ci_mean_columns(x[:, None], confidence, n_resamples, rng)
+  return float(lo[0]), float(hi[0])
+
+
+def bootstrap_ci_mean_columns(values: np.ndarray,
+                              confidence: float = DEFAULT_CONFIDENCE,
+                              n_resamples: int = DEFAULT_RESAMPLES,
+                              rng: RngLike = 0
+                              ) -> Tuple[np.ndarray, np.ndarray]:
+  """Percentile bootstrap CI of the mean of every column, resampling rows.
+
+  Rows are the independent units (runs) and columns the repeated measures
+  (episodes of a learning curve). One resample of the rows is shared by all
+  columns, so the band of a learning curve is the band of whole curves. The
+  resampled means are computed as multinomial weights times the matrix, so
+  memory is O(n_resamples x columns), not O(n_resamples x rows x columns).
+
+  Args:
+    values: Array of shape (n_rows, n_columns), finite values.
+    confidence: Coverage of the interval, in (0, 1).
+    n_resamples: Number of bootstrap resamples (>= 1).
+    rng: A numpy Generator or an integer seed.
+
+  Returns:
+    (low, high), two arrays of shape (n_columns,).
+
+  Raises:
+    ValueError: If ``values`` is not a non-empty finite 2-D array, or the
+      confidence or number of resamples is out of range.
+  """
+  values = np.asarray(values, dtype=np.float64)
+  if values.ndim != 2 or values.shape[0] == 0 or values.shape[1] == 0:
+    raise ValueError(
+        f'values must be a non-empty 2-D array, got shape {values.shape}')
+  if not np.all(np.isfinite(values)):
+    raise ValueError('values contain NaN or infinite values')
+  _check_confidence(confidence)
+  if n_resamples < 1:
+    raise ValueError(f'n_resamples must be >= 1, got {n_resamples}')
+  n = values.shape[0]
+  weights = _rng(rng).multinomial(n, np.full(n, 1.0 / n),
+                                  size=n_resamples) / n
+  boot = weights @ values  # (n_resamples, n_columns)
+  return _percentile_interval(boot, confidence)
+
+
+def iqm(x: np.ndarray, axis: int = -1) -> np.ndarray:
+  """Interquartile mean: the mean of the middle 50% of the values.
+
+  Drops ``floor(0.25 n)`` values from each end of the sorted sample and
+  averages the rest, exactly as ``scipy.stats.trim_mean(x, 0.25)`` (and the
+  `rliable` library, Agarwal et al. 2021) do. Robust to the outlier runs that
+  the paper's authors removed by hand.
+
+  Args:
+    x: Array of values; reduced along ``axis``.
+    axis: Axis to reduce.
+
+  Returns:
+    The IQM (a numpy scalar for 1-D input).
+
+  Raises:
+    ValueError: If the reduced axis is empty.
+  """
+  x = np.asarray(x, dtype=np.float64)
+  n = x.shape[axis]
+  if n == 0:
+    raise ValueError('iqm of an empty sample')
+  k = int(0.25 * n)
+  s = np.sort(x, axis=axis)
+  s = np.take(s, np.arange(k, n - k), axis=axis)
+  return s.mean(axis=axis)
+
+
+def stratified_bootstrap_ci(
+    strata: Sequence[Sequence[float]],
+    statistic: Callable[..., np.ndarray] = iqm,
+    confidence: float = DEFAULT_CONFIDENCE,
+    n_resamples: int = DEFAULT_RESAMPLES,
+    rng: RngLike = 0) -> Tuple[float, float, float]:
+  """Stratified percentile bootstrap CI of a statistic of pooled strata.
+
+  Each stratum (in Agarwal et al. 2021: the runs of one task) is resampled
+  with replacement independently, keeping its size; the resampled strata are
+  pooled and the statistic of the pool is recorded. With a single stratum
+  this is the ordinary percentile bootstrap.
+
+  Args:
+    strata: One or more one-dimensional samples.
+    statistic: Vectorised statistic ``f(array, axis=-1)``; default `iqm`.
+    confidence: Coverage of the interval, in (0, 1).
+    n_resamples: Number of bootstrap resamples (>= 1).
+    rng: A numpy Generator or an integer seed.
+
+  Returns:
+    (point estimate on the pooled data, low, high).
+
+  Raises:
+    ValueError: If there is no stratum, a stratum is empty or not finite, or
+      the confidence or number of resamples is out of range.
+  """
+  if len(strata) == 0:
+    raise ValueError('stratified_bootstrap_ci needs at least one stratum')
+  arrays = [_as_1d(s, f'stratum {i}') for i, s in enumerate(strata)]
+  _check_confidence(confidence)
+  if n_resamples < 1:
+    raise ValueError(f'n_resamples must be >= 1, got {n_resamples}')
+  gen = _rng(rng)
+  resampled = [s[gen.integers(0, s.size, size=(n_resamples, s.size))]
+               for s in arrays]
+  boot = statistic(np.concatenate(resampled, axis=1), axis=-1)
+  point = float(statistic(np.concatenate(arrays), axis=-1))
+  lo, hi = _percentile_interval(boot, confidence)
+  return point, float(lo), float(hi)
+
+
+def student_t(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
+  """Two-sided two-sample Student's t-test with pooled (equal) variance.
+
+  The paper's test (Student 1908); ``scipy.stats.ttest_ind(equal_var=True)``.
+
+  Args:
+    x: First sample (at least 2 values together with ``y``'s).
+    y: Second sample.
+
+  Returns:
+    (t statistic, two-sided p-value); the sign of t is that of
+    mean(x) - mean(y). NaN when there are no degrees of freedom (scipy's
+    behaviour for degenerate input).
+
+  Raises:
+    ValueError: If a sample is empty, not 1-D or not finite.
+  """
+  res = scipy_stats.ttest_ind(_as_1d(x, 'x'), _as_1d(y, 'y'), equal_var=True)
+  return float(res.statistic), float(res.pvalue)
+
+
+def welch_t(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
+  """Two-sided Welch's t-test (unequal variances; Welch 1947).
+
+  ``scipy.stats.ttest_ind(equal_var=False)``.
+
+  Args:
+    x: First sample.
+    y: Second sample.
+
+  Returns:
+    (t statistic, two-sided p-value); the sign of t is that of
+    mean(x) - mean(y).
+
+  Raises:
+    ValueError: If a sample is empty, not 1-D or not finite.
+  """
+  res = scipy_stats.ttest_ind(_as_1d(x, 'x'), _as_1d(y, 'y'), equal_var=False)
+  return float(res.statistic), float(res.pvalue)
+
+
+def holm(pvalues: Sequence[float]) -> np.ndarray:
+  """Holm's step-down adjusted p-values (Holm 1979).
+
+  With the m p-values sorted ascending, p_(1) <= ... <= p_(m), the adjusted
+  value of the i-th is max over j <= i of min(1, (m - j + 1) p_(j)); a
+  hypothesis is rejected at level alpha when its adjusted p-value is <= alpha.
+  Controls the family-wise error rate under any dependence. NaN p-values are
+  left NaN and do not count towards m.
+
+  Args:
+    pvalues: The raw p-values, each in [0, 1] or NaN.
+
+  Returns:
+    Adjusted p-values in the input order.
+
+  Raises:
+    ValueError: If a p-value is outside [0, 1] or the input is not 1-D.
+  """
+  p = np.asarray(pvalues, dtype=np.float64)
+  if p.ndim != 1:
+    raise ValueError(f'pvalues must be one-dimensional, got shape {p.shape}')
+  finite = ~np.isnan(p)
+  if np.any((p[finite] < 0) | (p[finite] > 1)):
+    raise ValueError(f'p-values must lie in [0, 1], got {p[finite]}')
+  out = np.full_like(p, np.nan)
+  idx = np.flatnonzero(finite)
+  m = idx.size
+  if m == 0:
+    return out
+  order = idx[np.argsort(p[idx], kind='stable')]
+  scaled = np.minimum(1.0, (m - np.arange(m)) * p[order])
+  out[order] = np.maximum.accumulate(scaled)
+  return out
+
+
+def hedges_g(x: Sequence[float], y: Sequence[float]) -> float:
+  """Hedges' g: the bias-corrected standardised mean difference.
+
+  g = J(df) * (mean(x) - mean(y)) / s_pooled with df = n_x + n_y - 2,
+  s_pooled^2 = ((n_x - 1) s_x^2 + (n_y - 1) s_y^2) / df, and the exact
+  small-sample correction J(df) = Gamma(df/2) / (sqrt(df/2) Gamma((df-1)/2))
+  (Hedges 1981), which the familiar 1 - 3 / (4 df - 1) approximates.
+
+  Args:
+    x: First sample.
+    y: Second sample (df must be >= 2, i.e. at least 4 values in all).
+
+  Returns:
+    g (positive when x has the larger mean). NaN when df < 2 or both samples
+    are constant with equal means; +-inf when they are constant and differ.
+
+  Raises:
+    ValueError: If a sample is empty, not 1-D or not finite.
+  """
+  x, y = _as_1d(x, 'x'), _as_1d(y, 'y')
+  df = x.size + y.size - 2
+  if df < 2:
+    return float('nan')
+  pooled = ((x.size - 1) * np.var(x, ddof=1) if x.size > 1 else 0.0) + (
+      (y.size - 1) * np.var(y, ddof=1) if y.size > 1 else 0.0)
+  s = np.sqrt(pooled / df)
+  diff = x.mean() - y.mean()
+  if s == 0:
+    return float('nan') if diff == 0 else float(np.sign(diff) * np.inf)
+  j = np.exp(special.gammaln(df / 2) - special.gammaln((df - 1) / 2)) / np.sqrt(
+      df / 2)
+  return float(j * diff / s)
+
+
+def probability_of_improvement(x: Sequence[float],
+                               y: Sequence[float]) -> float:
+  """Probability of improvement P(X > Y) + 0.5 P(X = Y).
+
+  The probability that a random run of X beats a random run of Y, ties
+  counting one half: the Mann-Whitney U statistic of x divided by
+  n_x n_y (Agarwal et al. 2021, who average it over tasks).
+
+  Args:
+    x: Sample of the candidate.
+    y: Sample of the baseline.
+
+  Returns:
+    A probability in [0, 1].
+
+  Raises:
+    ValueError: If a sample is empty, not 1-D or not finite.
+  """
+  x, y = _as_1d(x, 'x'), _as_1d(y, 'y')
+  diff = x[:, None] - y[None, :]
+  return float(((diff > 0).sum() + 0.5 * (diff == 0).sum()) / diff.size)
+
+
+def describe(x: Sequence[float],
+             confidence: float = DEFAULT_CONFIDENCE,
+             n_resamples: int = DEFAULT_RESAMPLES,
+             rng: RngLike = 0) -> dict:
+  """Summary of one group of runs.
+
+  Args:
+    x: One value per run.
+    confidence: Coverage of the bootstrap intervals.
+    n_resamples: Bootstrap resamples.
+    rng: A numpy Generator or an integer seed.
+
+  Returns:
+    Dict with n, mean, mean_ci_low, mean_ci_high, std (ddof=1; NaN for one
+    run), median, iqm, iqm_ci_low, iqm_ci_high.
+
+  Raises:
+    ValueError: If ``x`` is empty, not 1-D or not finite.
+  """
+  x = _as_1d(x)
+  gen = _rng(rng)
+  mean_lo, mean_hi = bootstrap_ci_mean(x, confidence, n_resamples, gen)
+  point, iqm_lo, iqm_hi = stratified_bootstrap_ci([x], iqm, confidence,
+                                                  n_resamples, gen)
+  return {
+      'n': int(x.size),
+      'mean': float(x.mean()),
+      'mean_ci_low': mean_lo,
+      'mean_ci_high': mean_hi,
+      'std': float(np.std(x, ddof=1)) if x.size > 1 else float('nan'),
+      'median': float(np.median(x)),
+      'iqm': point,
+      'iqm_ci_low': iqm_lo,
+      'iqm_ci_high': iqm_hi,
+  }
+
+
+def compare(x: Sequence[float], y: Sequence[float]) -> dict:
+  """Pairwise comparison of two groups of runs (x against y).
+
+  Args:
+    x: One value per run of the candidate level.
+    y: One value per run of the baseline level.
+
+  Returns:
+    Dict with t_student, p_student, t_welch, p_welch, hedges_g (x - y) and
+    prob_improvement P(x > y). Multiple-comparison adjustment is the
+    caller's job (`holm` across the pairs).
+
+  Raises:
+    ValueError: If a sample is empty, not 1-D or not finite.
+  """
+  t_s, p_s = student_t(x, y)
+  t_w, p_w = welch_t(x, y)
+  return {
+      't_student': t_s,
+      'p_student': p_s,
+      't_welch': t_w,
+      'p_welch': p_w,
+      'hedges_g': hedges_g(x, y),
+      'prob_improvement': probability_of_improvement(x, y),
+  }

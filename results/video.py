@@ -1,0 +1,522 @@
+"""Videos and fingertip force traces of a trained policy.
+
+Usage::
+
+  python -m results.video --run_dir=RUN [--out=FILE.mp4] [--episodes=1]
+      [--steps=N] [--fps=25] [--width=640] [--height=480] [--format=auto]
+      [--fast]
+
+``RUN`` is a run directory of a sweep (``DIR/<task>/<sensing>/run_<k>/`` with
+``config.json`` and ``policy.pt``). The policy acts deterministically (its mean
+action) in a fresh environment seeded with the run's evaluation seed (or
+``--seed``). Rendering is headless: ``MUJOCO_GL`` defaults to ``egl`` (set
+here before MuJoCo is imported). Each frame shows MuJoCo's contact points and
+contact force arrows and is labelled with the task, the sensing level, the
+time and the rotation of the ball so far (the sum of rewards x control
+timestep, i.e. the ``rotation_rad`` of the sweep's CSVs).
+
+Outputs (``STEM`` is ``--out`` without its extension; default
+``RUN/video.mp4``)::
+
+  STEM.mp4            H.264 via imageio-ffmpeg; if no encoder is available a
+                      GIF STEM.gif is written instead and a message says so
+  STEM_forces.png     per finger: touch (1D normal force) and the 3D pad force
+                      components against time, and the ball angle below
+  STEM_traces.csv     the same readings at every control step
+
+With ``--episodes=E > 1`` the episodes follow each other in one video and the
+plot and CSV get an ``_ep<e>`` suffix per episode. One frame is rendered every
+``round(1 / (fps x control_timestep))`` control steps (at least 1), so a video
+plays in real time; an episode of S steps gives ``ceil(S / stride)`` frames.
+Software EGL (this machine) renders a 640 x 480 frame in about 0.4 s, 0.1 s
+with ``--fast`` (no shadows, reflections or skybox): a full 10 s episode at
+25 fps (250 frames) takes about 2 minutes, or 30 s with ``--fast``.
+"""
+
+import csv
+import io
+import json
+import os
+import sys
+import tempfile
+from typing import Callable, Dict, List, Optional, Sequence
+
+os.environ.setdefault('MUJOCO_GL', 'egl')  # before mujoco / dm_control load
+
+import numpy as np  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+HAND_DOMAIN = 'hand'
+FORMATS = ('auto', 'mp4', 'gif')
+FINGER_NAMES = ('finger_0 (index)', 'finger_1 (middle)', 'finger_2 (thumb)')
+DEFAULT_FORCE_SCALE = 0.02  # m of arrow per N (MuJoCo's default is 0.005)
+DPI = 200
+
+
+def _atomic_write_bytes(path: str, data: bytes) -> None:
+  directory = os.path.dirname(os.path.abspath(path))
+  fd, tmp = tempfile.mkstemp(dir=directory, prefix='.' + os.path.basename(path),
+                             suffix='.tmp')
+  try:
+    with os.fdopen(fd, 'wb') as f:
+      f.write(data)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.unlink(tmp)
+    raise
+
+
+def read_config(run_dir: str) -> dict:
+  """Reads a run's config.json and fills domain/task/sensing from its path.
+
+  Args:
+    run_dir: The run directory.
+
+  Returns:
+    The config dict with at least ``domain``, ``task`` and ``sensing``.
+
+  Raises:
+    ValueError: If the directory, config.json or policy.pt is missing or the
+      config is not valid JSON.
+  """
+  if not os.path.isdir(run_dir):
+    raise ValueError(f'run_dir {run_dir!r} is not a directory')
+  for name in ('config.json', 'policy.pt'):
+    if not os.path.isfile(os.path.join(run_dir, name)):
+      raise ValueError(f'{run_dir} has no {name}; expected a run directory '
+                       'DIR/<task>/<sensing>/run_<k>/ written by '
+                       'run_experiment.py')
+  path = os.path.join(run_dir, 'config.json')
+  try:
+    with open(path) as f:
+      config = json.load(f)
+  except (OSError, json.JSONDecodeError) as e:
+    raise ValueError(f'{path}: not a readable JSON file ({e})') from e
+  if not isinstance(config, dict):
+    raise ValueError(f'{path}: expected a JSON object')
+  parts = os.path.normpath(os.path.abspath(run_dir)).split(os.sep)
+  config.setdefault('sensing', parts[-2] if len(parts) >= 2 else 'none')
+  if 'task' not in config:
+    raise ValueError(f'{path} has no "task" entry')
+  config.setdefault('domain', HAND_DOMAIN)
+  return config
+
+
+def make_env(config: dict, seed: Optional[int] = None):
+  """Builds the environment a run was trained in.
+
+  Args:
+    config: A run config (``domain``, ``task``, ``sensing``).
+    seed: Environment seed; default the run's ``eval_env_seed`` (else 0).
+
+  Returns:
+    A dm_env.Environment.
+
+  Raises:
+    ValueError: For an unknown domain, task or sensing level (from the
+      environment's own loader).
+  """
+  if seed is None:
+    seed = int(config.get('eval_env_seed', 0))
+  domain, task = config['domain'], config['task']
+  if domain == HAND_DOMAIN:
+    import hand_suite  # pylint: disable=g-import-not-at-top
+    return hand_suite.load(domain, task, task_kwargs={
+        'sensing': config['sensing'], 'random': seed})
+  from dm_control import suite  # pylint: disable=g-import-not-at-top
+  return suite.load(domain, task, task_kwargs={'random': seed})
+
+
+def _scene_option():
+  from dm_control.mujoco import wrapper  # pylint: disable=g-import-not-at-top
+  from dm_control.mujoco.wrapper.mjbindings import enums  # pylint: disable=g-import-not-at-top
+  option = wrapper.core.MjvOption()
+  option.flags[enums.mjtVisFlag.mjVIS_CONTACTPOINT] = True
+  option.flags[enums.mjtVisFlag.mjVIS_CONTACTFORCE] = True
+  return option
+
+
+def _font(size: int):
+  from PIL import ImageFont  # pylint: disable=g-import-not-at-top
+  try:
+    return ImageFont.load_default(size=size)
+  except TypeError:  # Pillow < 10.1: bitmap font, fixed size
+    return ImageFont.load_default()
+
+
+def label_frame(frame: np.ndarray, lines: Sequence[str]) -> np.ndarray:
+  """Draws text lines on a dark band at the top-left of an RGB frame.
+
+  Args:
+    frame: uint8 array of shape (height, width, 3).
+    lines: The text lines.
+
+  Returns:
+    A new uint8 array of the same shape.
+  """
+  from PIL import Image, ImageDraw  # pylint: disable=g-import-not-at-top
+  image = Image.fromarray(np.ascontiguousarray(frame))
+  draw = ImageDraw.Draw(image, 'RGBA')
+  size = max(10, frame.shape[0] // 28)
+  font = _font(size)
+  pad, step = size // 2, int(size * 1.25)
+  width = max(draw.textlength(line, font=font) for line in lines)
+  draw.rectangle([0, 0, width + 2 * pad, len(lines) * step + 2 * pad],
+                 fill=(0, 0, 0, 150))
+  for i, line in enumerate(lines):
+    draw.text((pad, pad + i * step), line, fill=(255, 255, 255), font=font)
+  return np.asarray(image)
+
+
+class _VideoWriter:
+  """Streams frames to an MP4, or collects them for a GIF fallback."""
+
+  def __init__(self, out: str, fps: float, fmt: str):
+    stem, _ = os.path.splitext(out)
+    self.fps = fps
+    self.frames = 0
+    self.message = None
+    self._writer = None
+    self._gif_frames: List[np.ndarray] = []
+    if fmt in ('auto', 'mp4'):
+      try:
+        import imageio  # pylint: disable=g-import-not-at-top
+        import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+        imageio_ffmpeg.get_ffmpeg_exe()
+        self.path = stem + '.mp4'
+        self._tmp = self._temp_name(self.path)
+        self._writer = imageio.get_writer(
+            self._tmp, format='FFMPEG', fps=fps, codec='libx264',
+            quality=8, macro_block_size=2, ffmpeg_log_level='error')
+      except (ImportError, RuntimeError, OSError) as e:
+        if fmt == 'mp4':
+          raise ValueError(f'no MP4 encoder available ({e}); use --format=gif '
+                           'or install imageio-ffmpeg') from e
+        self.message = (f'no MP4 encoder available ({e}); writing a GIF '
+                        'instead')
+        print(self.message, file=sys.stderr)
+    if self._writer is None:
+      self.path = stem + '.gif'
+
+  @staticmethod
+  def _temp_name(path):
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
+                               prefix='.' + os.path.basename(path),
+                               suffix=os.path.splitext(path)[1])
+    os.close(fd)
+    return tmp
+
+  def append(self, frame: np.ndarray) -> None:
+    if self._writer is not None:
+      self._writer.append_data(frame)
+    else:
+      self._gif_frames.append(frame)
+    self.frames += 1
+
+  def close(self) -> str:
+    """Finishes the file (atomically) and returns its path."""
+    if self._writer is not None:
+      self._writer.close()
+      umask = os.umask(0)
+      os.umask(umask)
+      os.chmod(self._tmp, 0o666 & ~umask)
+      os.replace(self._tmp, self.path)
+      return self.path
+    import imageio.v3 as iio  # pylint: disable=g-import-not-at-top
+    data = iio.imwrite('<bytes>', np.stack(self._gif_frames), extension='.gif',
+                       duration=1000.0 / self.fps, loop=0)
+    _atomic_write_bytes(self.path, data)
+    return self.path
+
+  def abort(self) -> None:
+    if self._writer is not None:
+      try:
+        self._writer.close()
+      finally:
+        if os.path.exists(self._tmp):
+          os.unlink(self._tmp)
+
+
+def rollout(env, agent, steps: Optional[int] = None,
+            on_frame: Optional[Callable[[np.ndarray], None]] = None,
+            stride: int = 1, width: int = 640, height: int = 480,
+            camera=None, force_scale: float = DEFAULT_FORCE_SCALE,
+            label: Sequence[str] = (), fast: bool = False
+            ) -> Dict[str, np.ndarray]:
+  """Runs one deterministic episode, recording readings and rendering frames.
+
+  Args:
+    env: The run's environment.
+    agent: An agent with ``act(observation, deterministic=True)``.
+    steps: Number of control steps (default: until the episode ends).
+    on_frame: Called with each labelled frame; None renders nothing.
+    stride: Render after every ``stride``-th control step (1, 1 + stride, ...).
+    width: Frame width in pixels.
+    height: Frame height in pixels.
+    camera: Camera name or id; default the model's ``front`` camera if it has
+      one, else MuJoCo's free camera.
+    force_scale: Length of the contact force arrows in m per N.
+    label: Lines written on every frame above the time and rotation line.
+    fast: Turn off shadows, reflections and the skybox (about 4x faster
+      with software EGL).
+
+  Returns:
+    Dict of arrays over the steps: ``time`` (s), ``reward``, ``rotation_rad``
+    (cumulative reward x control timestep), and for the hand domain also
+    ``ball_angle`` (rad), ``touch`` (steps, 3) and ``force`` (steps, 3, 3) in
+    N (pad frames).
+
+  Raises:
+    ValueError: If ``steps`` or ``stride`` is not positive.
+  """
+  if steps is not None and steps < 1:
+    raise ValueError(f'steps must be >= 1, got {steps}')
+  if stride < 1:
+    raise ValueError(f'stride must be >= 1, got {stride}')
+  timestep = env.reset()
+  physics = env.physics  # after reset: the first reset may compile a new one
+  dt = float(env.control_timestep())
+  task = getattr(env, 'task', None)
+  hand = getattr(task, 'hand', None)
+  ball = getattr(task, 'ball', None)
+  has_hand = hasattr(hand, 'fingertip_forces') and hasattr(ball, 'angle')
+  if on_frame is not None:
+    option = _scene_option()
+    physics.model.vis.map.force = force_scale
+    flags = ({'shadow': False, 'reflection': False, 'skybox': False}
+             if fast else None)
+    if camera is None:
+      try:
+        physics.model.name2id('front', 'camera')
+        camera = 'front'
+      except Exception:  # pylint: disable=broad-except
+        camera = -1
+  out = {k: [] for k in ('time', 'reward', 'rotation_rad', 'ball_angle',
+                         'touch', 'force')}
+  total, i = 0.0, 0
+  while not timestep.last() and (steps is None or i < steps):
+    timestep = env.step(agent.act(timestep.observation, deterministic=True))
+    total += float(timestep.reward or 0.0)
+    out['time'].append((i + 1) * dt)
+    out['reward'].append(float(timestep.reward or 0.0))
+    out['rotation_rad'].append(total * dt)
+    if has_hand:
+      out['ball_angle'].append(ball.angle(physics))
+      out['touch'].append(np.asarray(hand.fingertip_touch(physics)))
+      out['force'].append(np.asarray(hand.fingertip_forces(physics)))
+    if on_frame is not None and i % stride == 0:
+      frame = physics.render(height, width, camera_id=camera,
+                             scene_option=option, render_flag_overrides=flags)
+      status = (f't = {(i + 1) * dt:5.2f} s   rotation so far: '
+                f'{total * dt:+.2f} rad' if has_hand else
+                f't = {(i + 1) * dt:5.2f} s   return so far: {total:.1f}')
+      on_frame(label_frame(frame, list(label) + [status]))
+    i += 1
+  result = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()
+            if len(v) or k in ('time', 'reward', 'rotation_rad')}
+  return result
+
+
+def plot_traces(traces: Dict[str, np.ndarray], path: str, title: str) -> str:
+  """Plots the fingertip touch and 3D force traces and the ball angle.
+
+  Args:
+    traces: The output of `rollout` for the hand domain.
+    path: PNG file to write (atomically); a PDF beside it is not written.
+    title: Figure title.
+
+  Returns:
+    ``path``.
+
+  Raises:
+    ValueError: If the traces have no force readings (not the hand domain).
+  """
+  if 'force' not in traces:
+    raise ValueError('no fingertip readings: force traces need the hand domain')
+  import matplotlib  # pylint: disable=g-import-not-at-top
+  if 'matplotlib.pyplot' not in sys.modules:
+    matplotlib.use('Agg')
+  from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top
+  t = traces['time']
+  fig = Figure(figsize=(9, 9))
+  axes = fig.subplots(4, 1, sharex=True)
+  for k, ax in enumerate(axes[:3]):
+    ax.plot(t, traces['touch'][:, k], color='black', lw=1.8,
+            label='touch (normal, 1D)')
+    for c, (name, color) in enumerate(zip('xyz', ('tab:red', 'tab:green',
+                                                  'tab:blue'))):
+      ax.plot(t, traces['force'][:, k, c], color=color, lw=1,
+              label=f'force {name} (3D, pad frame)')
+    ax.set_ylabel(f'{FINGER_NAMES[k]}\nforce (N)', fontsize=8)
+    ax.grid(alpha=0.3)
+  axes[0].legend(fontsize=7, ncol=4, loc='upper right')
+  axes[3].plot(t, traces['ball_angle'], color='tab:purple', lw=1.4,
+               label='ball angle about +Y')
+  axes[3].plot(t, traces['rotation_rad'], color='tab:gray', lw=1, ls='--',
+               label='rotation so far (Σ reward × dt)')
+  axes[3].set_ylabel('ball (rad)', fontsize=8)
+  axes[3].set_xlabel('time (s)')
+  axes[3].legend(fontsize=7, loc='best')
+  axes[3].grid(alpha=0.3)
+  fig.suptitle(title, fontsize=10)
+  buf = io.BytesIO()
+  fig.savefig(buf, format='png', dpi=DPI, bbox_inches='tight')
+  _atomic_write_bytes(path, buf.getvalue())
+  return path
+
+
+def _traces_csv(traces: Dict[str, np.ndarray]) -> bytes:
+  columns = ['time_s', 'reward', 'rotation_rad']
+  has_hand = 'force' in traces
+  if has_hand:
+    columns.append('ball_angle_rad')
+    columns += [f'touch_{k}' for k in range(3)]
+    columns += [f'force_{k}_{c}' for k in range(3) for c in 'xyz']
+  buf = io.StringIO()
+  writer = csv.writer(buf, lineterminator='\n')
+  writer.writerow(columns)
+  for i in range(traces['time'].size):
+    row = [traces['time'][i], traces['reward'][i], traces['rotation_rad'][i]]
+    if has_hand:
+      row.append(traces['ball_angle'][i])
+      row += list(traces['touch'][i])
+      row += list(traces['force'][i].reshape(-1))
+    writer.writerow([repr(float(v)) for v in row])
+  return buf.getvalue().encode()
+
+
+def render_run(run_dir: str, out: Optional[str] = None, episodes: int = 1,
+               steps: Optional[int] = None, fps: float = 25.0,
+               width: int = 640, height: int = 480, fmt: str = 'auto',
+               seed: Optional[int] = None,
+               force_scale: float = DEFAULT_FORCE_SCALE,
+               fast: bool = False) -> dict:
+  """Renders episodes of a run's trained policy and plots its force traces.
+
+  Args:
+    run_dir: The run directory (config.json and policy.pt).
+    out: Video path; its extension is replaced by .mp4 or .gif (default
+      ``run_dir/video.mp4``).
+    episodes: Number of episodes, one after the other in the video.
+    steps: Control steps per episode (default: the whole episode).
+    fps: Target frame rate; frames are rendered every
+      ``max(1, round(1 / (fps * control_timestep)))`` steps.
+    width: Frame width in pixels (<= the model's offscreen width).
+    height: Frame height in pixels.
+    fmt: One of 'auto' (MP4, else GIF with a message), 'mp4', 'gif'.
+    seed: Environment seed (default: the run's evaluation seed).
+    force_scale: Contact force arrow length, m per N.
+    fast: Render without shadows, reflections and skybox (about 4x faster).
+
+  Returns:
+    Dict with ``video`` (path), ``frames`` (count), ``fps`` (of the file),
+    ``stride``, ``traces_png`` and ``traces_csv`` (lists of paths, one per
+    episode; the PNGs are empty lists outside the hand domain), ``rotation_rad``
+    (per episode) and ``message`` (the fallback note or None).
+
+  Raises:
+    ValueError: For a bad run directory or argument (the message names the
+      valid choices), or an agent that does not fit the environment.
+  """
+  if fmt not in FORMATS:
+    raise ValueError(f'unknown format {fmt!r}; valid formats: '
+                     f'{", ".join(FORMATS)}')
+  if episodes < 1:
+    raise ValueError(f'episodes must be >= 1, got {episodes}')
+  if steps is not None and steps < 1:
+    raise ValueError(f'steps must be >= 1, got {steps}')
+  if fps <= 0 or width < 16 or height < 16:
+    raise ValueError(f'need fps > 0 and width, height >= 16; got fps={fps}, '
+                     f'width={width}, height={height}')
+  config = read_config(run_dir)
+  env = make_env(config, seed)
+  from agents import ppo  # pylint: disable=g-import-not-at-top
+  agent = ppo.load(os.path.join(run_dir, 'policy.pt'), env=env)
+  env.reset()  # builds the physics
+  offscreen = env.physics.model.vis.global_
+  if width > offscreen.offwidth or height > offscreen.offheight:
+    raise ValueError(f'frame {width}x{height} exceeds the model\'s offscreen '
+                     f'buffer {offscreen.offwidth}x{offscreen.offheight}')
+  dt = float(env.control_timestep())
+  stride = max(1, int(round(1.0 / (fps * dt))))
+  out = out or os.path.join(run_dir, 'video.mp4')
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  stem = os.path.splitext(out)[0]
+  task_name = (config['task'] if config['domain'] == HAND_DOMAIN else
+               f'{config["domain"]}/{config["task"]}')
+  writer = _VideoWriter(out, 1.0 / (stride * dt), fmt)
+  pngs, csvs, rotations = [], [], []
+  try:
+    for e in range(episodes):
+      label = [f'{task_name} | sensing: {config["sensing"]}'
+               + (f' | episode {e + 1}/{episodes}' if episodes > 1 else '')]
+      traces = rollout(env, agent, steps, writer.append, stride, width, height,
+                       force_scale=force_scale, label=label, fast=fast)
+      rotations.append(float(traces['rotation_rad'][-1]))
+      suffix = f'_ep{e}' if episodes > 1 else ''
+      csv_path = f'{stem}_traces{suffix}.csv'
+      _atomic_write_bytes(csv_path, _traces_csv(traces))
+      csvs.append(csv_path)
+      if 'force' in traces:
+        pngs.append(plot_traces(
+            traces, f'{stem}_forces{suffix}.png',
+            f'{task_name}, sensing {config["sensing"]}, '
+            f'{os.path.basename(os.path.normpath(run_dir))}, episode {e + 1}: '
+            f'fingertip forces and ball angle'))
+    video = writer.close()
+  except BaseException:
+    writer.abort()
+    raise
+  return {'video': video, 'frames': writer.frames, 'fps': writer.fps,
+          'stride': stride, 'traces_png': pngs, 'traces_csv': csvs,
+          'rotation_rad': rotations, 'message': writer.message}
+
+
+def _define_flags():
+  # Defined only when run as a script (see results/analyze.py).
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  flags.DEFINE_string('run_dir', None, 'Run directory (config.json, policy.pt).',
+                      required=True)
+  flags.DEFINE_string('out', None, 'Video file (default RUN/video.mp4).')
+  flags.DEFINE_integer('episodes', 1, 'Episodes to render.', lower_bound=1)
+  flags.DEFINE_integer('steps', None, 'Control steps per episode (default: '
+                       'the whole episode).', lower_bound=1)
+  flags.DEFINE_float('fps', 25.0, 'Target frame rate (real time).')
+  flags.DEFINE_integer('width', 640, 'Frame width (pixels).')
+  flags.DEFINE_integer('height', 480, 'Frame height (pixels).')
+  flags.DEFINE_enum('format', 'auto', list(FORMATS),
+                    'auto: MP4, or GIF if no encoder; or force one.')
+  flags.DEFINE_integer('seed', None, 'Env seed (default: the run\'s eval seed).')
+  flags.DEFINE_float('force_scale', DEFAULT_FORCE_SCALE,
+                     'Contact force arrow length (m per N).')
+  flags.DEFINE_boolean('fast', False, 'No shadows, reflections or skybox '
+                       '(about 4x faster with software EGL).')
+  return flags.FLAGS
+
+
+def main(argv):
+  """CLI entry point."""
+  if len(argv) > 1:
+    raise SystemExit(f'video: unexpected arguments {argv[1:]}')
+  f = _FLAGS
+  try:
+    result = render_run(f.run_dir, f.out, f.episodes, f.steps, f.fps, f.width,
+                        f.height, f['format'].value, f.seed, f.force_scale,
+                        f.fast)
+  except ValueError as e:
+    raise SystemExit(f'video: error: {e}') from None
+  print(f'wrote {result["video"]} ({result["frames"]} frames at '
+        f'{result["fps"]:g} fps, one per {result["stride"]} control steps)')
+  for path in result['traces_png'] + result['traces_csv']:
+    print(f'wrote {path}')
+  print('rotation per episode (rad): '
+        + ', '.join(f'{r:+.3f}' for r in result['rotation_rad']))
+
+
+if __name__ == '__main__':
+  from absl import app  # pylint: disable=g-import-not-at-top
+  _FLAGS = _define_flags()
+  app.run(main)

@@ -1,0 +1,80 @@
+"""Tests of `python -m results.video` on a policy trained for one batch."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _run_video(*args):
+  env = dict(os.environ, PYTHONPATH=REPO)
+  env.setdefault('MUJOCO_GL', 'egl')
+  return subprocess.run([sys.executable, '-m', 'results.video', *args],
+                        capture_output=True, text=True, cwd=REPO, env=env,
+                        timeout=300, check=False)
+
+
+@pytest.fixture(scope='module')
+def run_dir(tmp_path_factory):
+  """A sweep-like run directory whose policy trained for one PPO batch."""
+  hand_suite = pytest.importorskip('hand_suite')
+  ppo = pytest.importorskip('agents.ppo')
+  run = tmp_path_factory.mktemp('sweep') / 'roll' / 'force' / 'run_0'
+  run.mkdir(parents=True)
+  env = hand_suite.load('hand', 'roll', task_kwargs={'sensing': 'force',
+                                                     'random': 0})
+  agent = ppo.train(env, None, 256, seed=0)
+  agent.save(str(run / 'policy.pt'))
+  with open(run / 'config.json', 'w') as f:
+    json.dump({'domain': 'hand', 'task': 'roll', 'sensing': 'force',
+               'seed': 0, 'eval_env_seed': 1}, f)
+  return str(run)
+
+
+def test_mp4_has_expected_frames_and_traces(run_dir, tmp_path):
+  import imageio.v3 as iio  # pylint: disable=g-import-not-at-top
+  out = str(tmp_path / 'clip.mp4')
+  # fps 50 at a 0.01 s control step: one frame every 2 steps, 3 per episode.
+  result = _run_video(f'--run_dir={run_dir}', f'--out={out}', '--steps=6',
+                      '--fps=50', '--episodes=2', '--width=160',
+                      '--height=128', '--fast')
+  assert result.returncode == 0, result.stderr
+  frames = iio.imread(out)
+  assert frames.shape == (6, 128, 160, 3)
+  assert frames.std() > 1.0  # rendered content, not a blank buffer
+  for e in range(2):
+    assert os.path.getsize(str(tmp_path / f'clip_forces_ep{e}.png')) > 10_000
+    with open(tmp_path / f'clip_traces_ep{e}.csv') as f:
+      rows = list(csv.DictReader(f))
+    assert len(rows) == 6
+    assert {'time_s', 'rotation_rad', 'ball_angle_rad', 'touch_0',
+            'force_2_z'} <= set(rows[0])
+    assert float(rows[-1]['time_s']) == pytest.approx(0.06)
+  assert '6 frames at 50 fps' in result.stdout
+  assert 'Traceback' not in result.stderr
+
+
+def test_gif_writer_frame_count(tmp_path):
+  import imageio.v3 as iio  # pylint: disable=g-import-not-at-top
+  import numpy as np  # pylint: disable=g-import-not-at-top
+  from results import video  # pylint: disable=g-import-not-at-top
+  writer = video._VideoWriter(str(tmp_path / 'x.mp4'), 25.0, 'gif')
+  for i in range(5):
+    frame = np.zeros((32, 48, 3), np.uint8)
+    frame[:, : 8 * (i + 1)] = 200
+    writer.append(video.label_frame(frame, ['roll | sensing: force']))
+  path = writer.close()
+  assert path == str(tmp_path / 'x.gif')
+  assert iio.imread(path, index=None).shape[:3] == (5, 32, 48)
+
+
+def test_bad_run_dir_clear_message(tmp_path):
+  result = _run_video(f'--run_dir={tmp_path}')
+  assert result.returncode != 0
+  assert 'no config.json' in result.stderr
+  assert 'Traceback' not in result.stderr
