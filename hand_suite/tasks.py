@@ -280,12 +280,14 @@ class HandEnvironment(composer.Environment):
     return dm_env.TimeStep(dm_env.StepType.MID, reward, discount, obs)
 
   def _checked(self, fn, *args):
+    start = self._physics.time()
     try:
       return fn(*args)
     except control.PhysicsError as e:
       raise control.PhysicsError(
-          f'the simulation diverged at t={self._physics.time():.3f} s ({e}); '
-          'the episode cannot go on, call reset()') from e
+          f'the simulation diverged during the control step that started at '
+          f't={start:.3f} s ({e}); MuJoCo has reset the state, so the episode '
+          'cannot go on: call reset()') from e
 
   def _make_readers(self):
     """(key, data array, index) per observation, or None if not possible."""

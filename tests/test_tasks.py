@@ -1,0 +1,488 @@
+"""Conformance, reward, bad-input and composition tests of the hand_suite tasks.
+
+Every task x sensing level is checked: specs, step types over a whole episode,
+the reward recomputed from physics, determinism, randomised starts, that the
+sensing levels differ only in their tactile observables, and that the fast
+step path gives the same episodes as Composer's own loop.
+
+Building an environment costs about a second (the compiler computes the muscle
+length ranges), so environments are cached per module and tests that need a
+known start reseed the environment's own `random_state` in place before
+`reset()` (see `_reset`).
+"""
+
+import functools
+
+from dm_control import composer
+from dm_control import mjcf
+from dm_control.rl import control
+import dm_env
+from dm_env import specs
+import numpy as np
+import pytest
+
+import hand_suite
+from hand_suite import ball as ball_lib
+from hand_suite import hand as hand_lib
+from hand_suite import tasks
+
+COMBOS = [(task, sensing) for _, task in hand_suite.ALL_TASKS
+          for sensing in hand_suite.SENSING_LEVELS]
+COMBO_IDS = [f'{task}-{sensing}' for task, sensing in COMBOS]
+TASK_NAMES = [task for _, task in hand_suite.ALL_TASKS]
+
+STEPS_PER_EPISODE = 1000
+CONTROL_TIMESTEP = 0.01   # s
+PHYSICS_TIMESTEP = 0.002  # s
+NUM_ACTUATORS = 9
+FINGERS = ('finger_0', 'finger_1', 'finger_2')
+TACTILE_SUFFIXES = ('/touch', '/force')
+GRASP = np.array([0.5, 0, 0, 0.5, 0, 0, 0.5, 0, 0])  # the three flexors at 0.5
+
+
+def _expected_obs_shapes(sensing):
+  shapes = {}
+  for f in FINGERS:
+    shapes[f'hand/{f}/joint_positions'] = (2,)
+    shapes[f'hand/{f}/joint_velocities'] = (2,)
+    if sensing == 'touch':
+      shapes[f'hand/{f}/touch'] = (1,)
+    elif sensing == 'force':
+      shapes[f'hand/{f}/force'] = (3,)
+  shapes.update({'ball/position': (3,), 'ball/velocity': (3,),
+                 'ball/angle': (1,), 'ball/angular_velocity': (1,)})
+  return shapes
+
+
+def _is_tactile(key):
+  return key.endswith(TACTILE_SUFFIXES)
+
+
+def _load(task, sensing, seed=0, fast_step=True):
+  return hand_suite.load('hand', task, task_kwargs={'sensing': sensing,
+                                                    'random': seed},
+                         environment_kwargs={'fast_step': fast_step})
+
+
+def _actions(seed, n):
+  return np.random.RandomState(seed).uniform(size=(n, NUM_ACTUATORS))
+
+
+@functools.lru_cache(maxsize=None)
+def _cached(task, sensing, fast_step=True):
+  """(env, record): env built with seed 0 and the record of its first episode.
+
+  The record is the first reset's TimeStep and the TimeSteps of 50 steps of
+  `_actions(0, 50)`, taken before any other test touches the environment.
+  """
+  env = _load(task, sensing, seed=0, fast_step=fast_step)
+  return env, _record(env, _actions(0, 50))
+
+
+def _record(env, actions):
+  steps = [env.reset()]
+  steps += [env.step(a) for a in actions]
+  return steps
+
+
+def _reset(env, seed):
+  """Reseeds the environment's own random_state in place, then resets."""
+  env.random_state.seed(seed)
+  return env.reset()
+
+
+def _assert_same_timesteps(a, b):
+  assert len(a) == len(b)
+  for i, (x, y) in enumerate(zip(a, b)):
+    assert x.step_type == y.step_type, i
+    assert x.reward == y.reward, i
+    assert x.discount == y.discount, i
+    assert list(x.observation) == list(y.observation), i
+    for key in x.observation:
+      np.testing.assert_array_equal(x.observation[key], y.observation[key],
+                                    err_msg=f'step {i}, {key}')
+
+
+# ---------------------------------------------------------------------------
+# Registry and specs.
+
+
+def test_registry():
+  assert hand_suite.ALL_TASKS == (('hand', 'roll'), ('hand', 'roll_spring'))
+  assert hand_suite.SENSING_LEVELS == ('none', 'touch', 'force')
+
+
+@pytest.mark.parametrize('task,sensing', COMBOS, ids=COMBO_IDS)
+def test_specs(task, sensing):
+  env, _ = _cached(task, sensing)
+  assert isinstance(env, dm_env.Environment)
+  action_spec = env.action_spec()
+  assert isinstance(action_spec, specs.BoundedArray)
+  assert action_spec.shape == (NUM_ACTUATORS,)
+  assert action_spec.dtype == np.float64
+  np.testing.assert_array_equal(action_spec.minimum, np.zeros(NUM_ACTUATORS))
+  np.testing.assert_array_equal(action_spec.maximum, np.ones(NUM_ACTUATORS))
+
+  obs_spec = env.observation_spec()
+  expected = _expected_obs_shapes(sensing)
+  assert set(obs_spec) == set(expected)
+  for key, spec in obs_spec.items():
+    assert spec.shape == expected[key], key
+    assert spec.dtype == np.float64, key
+
+  assert env.control_timestep() == pytest.approx(CONTROL_TIMESTEP, abs=1e-12)
+  assert env.physics.timestep() == pytest.approx(PHYSICS_TIMESTEP, abs=1e-12)
+  assert env.task.step_limit == STEPS_PER_EPISODE
+  assert env.task.sensing == sensing
+  # Actuator order documented in hand.py: (flexor, extensor_mcp, extensor) per finger.
+  names = [env.physics.model.id2name(i, 'actuator') for i in range(NUM_ACTUATORS)]
+  assert names == [f'hand/{f}/{t}' for f in FINGERS
+                   for t in ('flexor', 'extensor_mcp', 'extensor')]
+
+
+@pytest.mark.parametrize('task,stiffness', [('roll', 0.0),
+                                            ('roll_spring', 30000.0)])
+def test_hinge_spring(task, stiffness):
+  env, _ = _cached(task, 'none')
+  hinge = env.physics.bind(env.task.ball.hinge)
+  np.testing.assert_array_equal(hinge.stiffness, stiffness)
+  np.testing.assert_array_equal(hinge.damping, 0.0)
+  np.testing.assert_array_equal(hinge.frictionloss, 0.0)
+
+
+# ---------------------------------------------------------------------------
+# A whole episode: step types, reward from physics, observations.
+
+
+@pytest.mark.parametrize('task,sensing', COMBOS, ids=COMBO_IDS)
+def test_episode(task, sensing):
+  env, _ = _cached(task, sensing)
+  physics = env.physics
+  obs_spec = env.observation_spec()
+  ts = _reset(env, 11)
+  physics = env.physics
+  assert ts.step_type == dm_env.StepType.FIRST
+  assert ts.reward is None and ts.discount is None
+  assert physics.time() == 0.0
+
+  hinge = physics.bind(env.task.ball.hinge)
+  start_angle = float(hinge.qpos[0])
+  observations = [ts.observation]
+  rewards = []
+  actions = _actions(12, STEPS_PER_EPISODE)
+  for i, action in enumerate(actions):
+    before = float(physics.named.data.qpos['ball/hinge'][0])
+    ts = env.step(action)
+    after = float(physics.named.data.qpos['ball/hinge'][0])
+    step = i + 1
+    if step < STEPS_PER_EPISODE:
+      assert ts.step_type == dm_env.StepType.MID, step
+    else:
+      assert ts.step_type == dm_env.StepType.LAST, step
+    assert ts.discount == 1.0, step
+    assert isinstance(ts.reward, float), step
+    assert np.isfinite(ts.reward), step
+    # Reward: rotation about +Y during the step / control timestep.
+    assert ts.reward == pytest.approx((after - before) / CONTROL_TIMESTEP,
+                                      rel=1e-12, abs=1e-9), step
+    for key, spec in obs_spec.items():
+      spec.validate(ts.observation[key])
+    rewards.append(ts.reward)
+    observations.append(ts.observation)
+  assert ts.last()
+  assert physics.time() == pytest.approx(STEPS_PER_EPISODE * CONTROL_TIMESTEP)
+  # The return is 100 x radians rotated.
+  rotation = float(hinge.qpos[0]) - start_angle
+  assert sum(rewards) * CONTROL_TIMESTEP == pytest.approx(rotation, abs=1e-9)
+
+  # The last observation is the physics state (read independently of the env).
+  obs = ts.observation
+  named = physics.named.data
+  for f in FINGERS:
+    np.testing.assert_array_equal(
+        obs[f'hand/{f}/joint_positions'],
+        named.qpos[[f'hand/{f}/mcp', f'hand/{f}/pip']])
+    np.testing.assert_array_equal(
+        obs[f'hand/{f}/joint_velocities'],
+        named.qvel[[f'hand/{f}/mcp', f'hand/{f}/pip']])
+  slides = ['ball/slide_x', 'ball/slide_y', 'ball/slide_z']
+  np.testing.assert_array_equal(obs['ball/position'], named.qpos[slides])
+  np.testing.assert_array_equal(obs['ball/velocity'], named.qvel[slides])
+  np.testing.assert_array_equal(obs['ball/angle'], named.qpos[['ball/hinge']])
+  np.testing.assert_array_equal(obs['ball/angular_velocity'],
+                                named.qvel[['ball/hinge']])
+  if sensing == 'touch':
+    touch = np.concatenate([obs[f'hand/{f}/touch'] for f in FINGERS])
+    np.testing.assert_array_equal(touch, env.task.hand.fingertip_touch(physics))
+  if sensing == 'force':
+    force = np.stack([obs[f'hand/{f}/force'] for f in FINGERS])
+    np.testing.assert_array_equal(force, env.task.hand.fingertip_forces(physics))
+
+  # No proprioceptive or ball observation is constant over the episode (and
+  # earlier observations were not overwritten in place by later steps).
+  for key in obs_spec:
+    if _is_tactile(key):
+      continue
+    values = np.stack([o[key] for o in observations])
+    assert np.all(values.std(axis=0) > 0), key
+
+  # After LAST the next step starts a new episode.
+  ts = env.step(actions[0])
+  assert ts.step_type == dm_env.StepType.FIRST
+
+
+# ---------------------------------------------------------------------------
+# Determinism and randomised starts.
+
+
+@pytest.mark.parametrize('task,sensing', COMBOS, ids=COMBO_IDS)
+def test_same_seed_same_episode(task, sensing):
+  _, record = _cached(task, sensing)
+  fresh = _load(task, sensing, seed=0)
+  _assert_same_timesteps(record, _record(fresh, _actions(0, 50)))
+
+
+@pytest.mark.parametrize('task,sensing', COMBOS, ids=COMBO_IDS)
+def test_different_seeds_different_starts(task, sensing):
+  _, record = _cached(task, sensing)
+  first = _load(task, sensing, seed=1).reset().observation
+  differing = [key for key in first
+               if not np.array_equal(first[key], record[0].observation[key])]
+  # Joint positions of the hand and the ball are drawn; velocities start at 0.
+  for f in FINGERS:
+    assert f'hand/{f}/joint_positions' in differing
+  assert 'ball/position' in differing and 'ball/angle' in differing
+  # Resets of one environment differ from each other too.
+  env, _ = _cached(task, sensing)
+  a = env.reset().observation
+  b = env.reset().observation
+  assert not np.array_equal(a['ball/position'], b['ball/position'])
+
+
+@pytest.mark.parametrize('task,sensing', COMBOS, ids=COMBO_IDS)
+def test_initial_state(task, sensing):
+  env, _ = _cached(task, sensing)
+  draws = []
+  for seed in range(20):
+    _reset(env, seed)
+    physics = env.physics
+    for joints in (env.task.hand.joints, env.task.ball.joints):
+      bound = physics.bind(joints)
+      qpos = np.array(bound.qpos)   # a copy: bound.qpos views physics data
+      # Rest is 0 for every joint; the draw is within +-0.1 (rad or m).
+      assert np.all(np.abs(qpos) <= 0.1 + 1e-12), qpos
+      limited = np.asarray(bound.limited, dtype=bool)
+      lo, hi = bound.range[:, 0], bound.range[:, 1]
+      assert np.all(~limited | ((qpos >= lo) & (qpos <= hi))), qpos
+      np.testing.assert_array_equal(bound.qvel, 0.0)
+      draws.append(qpos)
+    np.testing.assert_array_equal(physics.data.act, 0.0)
+  draws = np.concatenate(draws)
+  # The draws are spread over the interval, not a fixed or tiny offset.
+  assert draws.min() < -0.08 and draws.max() > 0.08
+  assert len(np.unique(draws)) > 0.5 * draws.size
+
+
+# ---------------------------------------------------------------------------
+# Sensing levels differ only in their tactile observables.
+
+
+@pytest.mark.parametrize('task', TASK_NAMES)
+def test_sensing_levels_differ_only_in_tactile_observables(task):
+  envs = {s: _cached(task, s)[0] for s in hand_suite.SENSING_LEVELS}
+  ref = envs['none']
+  ref_spec = ref.observation_spec()
+  assert not any(_is_tactile(k) for k in ref_spec)
+  for sensing, env in envs.items():
+    assert env.action_spec() == ref.action_spec(), sensing
+    spec = env.observation_spec()
+    non_tactile = [k for k in spec if not _is_tactile(k)]
+    assert non_tactile == list(ref_spec), sensing
+    for key in non_tactile:
+      assert spec[key] == ref_spec[key], (sensing, key)
+    tactile = sorted(k for k in spec if _is_tactile(k))
+    if sensing == 'none':
+      assert not tactile
+    else:
+      assert tactile == [f'hand/{f}/{sensing}' for f in FINGERS]
+
+  # Same seed and actions (a grasp, so that the pads touch, then random
+  # activity): the non-tactile observations and rewards are identical.
+  actions = np.concatenate([np.tile(GRASP, (150, 1)), _actions(5, 100)])
+  runs = {}
+  for sensing, env in envs.items():
+    runs[sensing] = [_reset(env, 3)] + [env.step(a) for a in actions]
+  touched = np.array([ts.observation['hand/finger_0/touch'][0]
+                      for ts in runs['touch']])
+  assert touched.max() > 1.0   # the comparison covers contact
+  for sensing in ('touch', 'force'):
+    for i, (x, y) in enumerate(zip(runs['none'], runs[sensing])):
+      assert x.reward == y.reward, (sensing, i)
+      for key in x.observation:
+        np.testing.assert_array_equal(x.observation[key], y.observation[key],
+                                      err_msg=f'{sensing}, step {i}, {key}')
+
+
+# ---------------------------------------------------------------------------
+# The fast step path equals Composer's own per-substep loop.
+
+
+@pytest.mark.parametrize('task,sensing', COMBOS, ids=COMBO_IDS)
+def test_fast_step_equals_composer_step(task, sensing):
+  fast, _ = _cached(task, sensing, fast_step=True)
+  slow, _ = _cached(task, sensing, fast_step=False)
+  actions = _actions(21, STEPS_PER_EPISODE)
+  runs = []
+  for env in (fast, slow):
+    runs.append([_reset(env, 20)] + [env.step(a) for a in actions])
+  assert runs[0][-1].last() and runs[1][-1].last()
+  _assert_same_timesteps(runs[0], runs[1])
+  np.testing.assert_array_equal(fast.physics.data.qpos, slow.physics.data.qpos)
+  np.testing.assert_array_equal(fast.physics.data.act, slow.physics.data.act)
+
+
+# ---------------------------------------------------------------------------
+# Bad input.
+
+
+def test_unknown_domain():
+  with pytest.raises(ValueError, match='hand'):
+    hand_suite.load('cartpole', 'roll')
+
+
+def test_unknown_task():
+  with pytest.raises(ValueError) as e:
+    hand_suite.load('hand', 'balance')
+  assert 'balance' in str(e.value)
+  for _, task in hand_suite.ALL_TASKS:
+    assert task in str(e.value)
+
+
+@pytest.mark.parametrize('task', TASK_NAMES)
+def test_unknown_sensing_level(task):
+  with pytest.raises(ValueError) as e:
+    hand_suite.load('hand', task, task_kwargs={'sensing': 'vision'})
+  assert 'vision' in str(e.value)
+  for level in hand_suite.SENSING_LEVELS:
+    assert level in str(e.value)
+  with pytest.raises(ValueError, match='none, touch, force'):
+    tasks.Roll(sensing='Force')
+
+
+def test_unknown_task_kwarg():
+  with pytest.raises(ValueError, match='sensing, random'):
+    hand_suite.load('hand', 'roll', task_kwargs={'sensor': 'force'})
+
+
+BAD_ACTIONS = {
+    'short': np.zeros(8),
+    'long': np.zeros(10),
+    'scalar': np.float64(0.5),
+    'matrix': np.zeros((3, 3)),
+    'batched': np.zeros((1, 9)),
+    'nan': np.where(np.arange(9) == 4, np.nan, 0.5),
+    'inf': np.where(np.arange(9) == 0, np.inf, 0.5),
+    '-inf': np.where(np.arange(9) == 8, -np.inf, 0.5),
+}
+
+
+@pytest.mark.parametrize('fast_step', [True, False], ids=['fast', 'composer'])
+@pytest.mark.parametrize('name', list(BAD_ACTIONS))
+def test_bad_action_raises(name, fast_step):
+  env, _ = _cached('roll', 'none', fast_step=fast_step)
+  _reset(env, 0)
+  env.step(GRASP)
+  physics = env.physics
+  time, ctrl = physics.time(), physics.data.ctrl.copy()
+  qpos = physics.data.qpos.copy()
+  with pytest.raises(ValueError, match='shape|NaN'):
+    env.step(BAD_ACTIONS[name])
+  # Nothing was applied or stepped, and the episode goes on.
+  assert physics.time() == time
+  np.testing.assert_array_equal(physics.data.ctrl, ctrl)
+  np.testing.assert_array_equal(physics.data.qpos, qpos)
+  assert env.step(GRASP).step_type == dm_env.StepType.MID
+
+
+@pytest.mark.parametrize('fast_step', [True, False], ids=['fast', 'composer'])
+def test_out_of_bounds_action_is_clipped(fast_step):
+  env, _ = _cached('roll', 'none', fast_step=fast_step)
+  action = np.array([2.0, -1.0, 0.5, 1.0 + 1e-9, -1e-9, 0.0, 1e6, -1e6, 0.25])
+  clipped = np.clip(action, 0.0, 1.0)
+  _reset(env, 4)
+  ts_out = env.step(action)
+  np.testing.assert_array_equal(env.physics.data.ctrl, clipped)
+  assert env.physics.data.ctrl[0] == 1.0 and env.physics.data.ctrl[1] == 0.0
+  _reset(env, 4)
+  ts_in = env.step(clipped)
+  _assert_same_timesteps([ts_out], [ts_in])
+  # A plain list is accepted like an array.
+  _reset(env, 4)
+  _assert_same_timesteps([env.step(list(clipped))], [ts_in])
+
+
+@pytest.mark.parametrize('fast_step', [True, False], ids=['fast', 'composer'])
+@pytest.mark.parametrize('field', ['qvel', 'qpos'])
+def test_divergence_raises_physics_error(field, fast_step):
+  env, _ = _cached('roll', 'none', fast_step=fast_step)
+  _reset(env, 0)
+  for _ in range(10):
+    env.step(GRASP)
+  physics = env.physics
+  hinge = physics.bind(env.task.ball.hinge)
+  if field == 'qvel':
+    hinge.qvel = 1e12   # beyond MuJoCo's mjMAXVAL (1e10)
+  else:
+    hinge.qpos = np.nan
+  with pytest.raises(control.PhysicsError, match='diverged'):
+    env.step(GRASP)
+  # reset() recovers a valid state.
+  ts = env.reset()
+  assert ts.first()
+  for value in ts.observation.values():
+    assert np.all(np.isfinite(value))
+  ts = env.step(GRASP)
+  assert np.all(np.isfinite(env.physics.data.qpos))
+
+
+# ---------------------------------------------------------------------------
+# Composition in user code.
+
+
+def test_hand_and_custom_ball_in_user_arena():
+  arena = composer.Arena(name='user_arena')
+  hand = hand_lib.Hand()
+  ball = ball_lib.Ball(mass=1.0, radius=0.3)
+  arena.attach(hand)
+  arena.attach(ball).pos = (0.5, 0.5, 1.8)
+  physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+  ball_body = ball.mjcf_model.find('body', 'ball')
+  assert float(physics.bind(ball_body).mass) == pytest.approx(1.0, rel=1e-12)
+  assert float(physics.bind(ball.geom).size[0]) == pytest.approx(0.3, rel=1e-12)
+  assert physics.model.nu == NUM_ACTUATORS
+  assert physics.model.njnt == 6 + 4
+  # The slide spring-dampers follow the asked mass: natural period 0.09 s,
+  # critically damped.
+  slides = physics.bind(ball.slides)
+  k, b = np.asarray(slides.stiffness), np.asarray(slides.damping)
+  np.testing.assert_allclose(np.sqrt(1.0 / k), ball_lib.SLIDE_TIME_CONSTANT,
+                             rtol=1e-9)
+  np.testing.assert_allclose(b / (2 * np.sqrt(k * 1.0)), 1.0, rtol=1e-9)
+  physics.step(10)
+  assert np.all(np.isfinite(physics.data.qpos))
+
+
+def test_roll_with_custom_ball_runs():
+  ball = ball_lib.Ball(mass=1.0, radius=0.3)
+  task = tasks.Roll(sensing='touch', ball=ball)
+  env = tasks.make_environment(task, random=0)
+  ts = env.reset()
+  physics = env.physics
+  assert float(physics.bind(ball.mjcf_model.find('body', 'ball')).mass) == 1.0
+  assert float(physics.bind(ball.geom).size[0]) == 0.3
+  assert set(ts.observation) == set(_expected_obs_shapes('touch'))
+  for _ in range(100):
+    ts = env.step(GRASP)
+    assert np.isfinite(ts.reward)
+  for value in ts.observation.values():
+    assert np.all(np.isfinite(value))
