@@ -1,0 +1,1 @@
+"""Learners for hand_suite: a hand-written PyTorch PPO (``agents.ppo``)."""
