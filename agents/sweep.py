@@ -457,6 +457,9 @@ def atomic_write(path: str, data: bytes) -> None:
       f.write(data)
       f.flush()
       os.fsync(f.fileno())
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; honour the umask instead
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):

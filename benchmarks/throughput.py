@@ -17,7 +17,10 @@ is shared and absolute times drift):
   5. the sweep runner with 2 worker processes against 1 (the scaling factor), and
      the paper's full study (3.3e8 samples) extrapolated from the 2-worker rate.
 
-Prints a table with the ratios and the targets of issue 6, and writes JSON.
+Prints a table with the ratios and the targets of issue 6, and writes JSON. The
+sweep rows also give the CPU steal time (the share of CPU the hypervisor took
+from this VM while the sweep ran, as vmstat's `st`): on a shared VM two busy
+workers may not get two cores.
 """
 
 import argparse
@@ -135,11 +138,32 @@ def bench_sb3(repeats, steps):
   return {'sb3_sps': steps / _median_time(run, repeats)}
 
 
+def _cpu_times():
+  """(busy, steal) jiffies of all CPUs from /proc/stat, or None off Linux."""
+  try:
+    with open('/proc/stat') as f:
+      fields = [int(x) for x in f.readline().split()[1:]]
+  except OSError:
+    return None
+  idle = fields[3] + fields[4]
+  steal = fields[7] if len(fields) > 7 else 0
+  return sum(fields[:8]) - idle, steal
+
+
+def _steal_fraction(before, after):
+  """Share of the CPU time the hypervisor took from this VM (vmstat's `st`)."""
+  if before is None or after is None:
+    return float('nan')
+  busy = after[0] - before[0]
+  return (after[1] - before[1]) / busy if busy else float('nan')
+
+
 def bench_sweep(runs, steps, group_size):
   """Wall time of one sweep on 1 and on 2 worker processes."""
   from agents import sweep  # pylint: disable=g-import-not-at-top
   out = {}
   for workers in (1, 2):
+    cpu = _cpu_times()
     tmp = tempfile.mkdtemp(prefix='hand_suite_bench_')
     try:
       config = sweep.make_config(tasks='roll', sensing='force', num_runs=runs,
@@ -151,6 +175,7 @@ def bench_sweep(runs, steps, group_size):
       if result.failed:
         raise RuntimeError(f'sweep runs failed: {result.failed}')
       out[f'sweep_{workers}w_sps'] = runs * steps / wall
+      out[f'sweep_{workers}w_steal'] = _steal_fraction(cpu, _cpu_times())
     finally:
       shutil.rmtree(tmp, ignore_errors=True)
   out['sweep_scaling'] = out['sweep_2w_sps'] / out['sweep_1w_sps']
@@ -165,7 +190,7 @@ def main():
   parser.add_argument('--members', type=int, default=8)
   parser.add_argument('--sb3_steps', type=int, default=2048)
   parser.add_argument('--sweep_runs', type=int, default=8)
-  parser.add_argument('--sweep_steps', type=int, default=10240)
+  parser.add_argument('--sweep_steps', type=int, default=20480)
   parser.add_argument('--group_size', type=int, default=4)
   parser.add_argument('--skip_sweep', action='store_true')
   parser.add_argument('--out', default='benchmarks/out/throughput.json')
@@ -204,9 +229,10 @@ def main():
                  '>= 5x'))
     rows.append(('   ours solo / SB3', '', '', f"{r['ppo_solo_sps'] / r['sb3_sps']:.1f}x", ''))
   if 'sweep_scaling' in r:
-    rows.append(('5. sweep, 1 worker', '', f"{r['sweep_1w_sps']:,.0f}", '', ''))
-    rows.append(('5. sweep, 2 workers', '', f"{r['sweep_2w_sps']:,.0f}",
-                 f"{r['sweep_scaling']:.2f}x", '>= 1.8x'))
+    rows.append((f"5. sweep, 1 worker (steal {r['sweep_1w_steal']:.0%})", '',
+                 f"{r['sweep_1w_sps']:,.0f}", '', ''))
+    rows.append((f"5. sweep, 2 workers (steal {r['sweep_2w_steal']:.0%})", '',
+                 f"{r['sweep_2w_sps']:,.0f}", f"{r['sweep_scaling']:.2f}x", '>= 1.8x'))
     rows.append(('   full study (3.3e8 samples)', '', f"{r['study_hours']:.1f} h", '', '<= 8 h'))
   print(f"\nroll/force, {r['date']}, {r['host']}, {r['cpu_count']} cores, "
         f"{r['contacts']} contacts in the closed grasp")
