@@ -334,7 +334,10 @@ def test_faults_fail_only_their_runs_and_rerun_retries_them(smoke, tmp_path):
 
 
 def test_ray_launcher_matches_local(smoke, tmp_path):
-  pytest.importorskip('ray')
+  if os.environ.get('CI'):
+    import ray  # pylint: disable=g-import-not-at-top,unused-import  # CI installs the extra: never skip there
+  else:
+    pytest.importorskip('ray')
   smoke_out, _ = smoke
   out = str(tmp_path / 'ray')
   proc = run_cli([*COMMON, '--workers=2', '--launcher=ray', f'--results_dir={out}'],
