@@ -63,7 +63,7 @@ import os
 import sys
 import tempfile
 import warnings
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -239,25 +239,33 @@ def load_run(run_dir: str, level: str) -> Run:
 # Helpers: atomic writes, formatting.
 
 
-def _umask_mode() -> int:
-  umask = os.umask(0)
-  os.umask(umask)
-  return 0o666 & ~umask
+def _atomic(path: str, write: Callable[[str], None]) -> None:
+  """Calls ``write(tmp)`` on a temporary file beside ``path``, then renames it.
 
-
-def _atomic_write_text(path: str, text: str) -> None:
+  The file gets the permissions of the umask (mkstemp creates 0600); nothing is
+  left behind if ``write`` raises.
+  """
   directory = os.path.dirname(os.path.abspath(path))
   fd, tmp = tempfile.mkstemp(dir=directory, prefix='.' + os.path.basename(path),
                              suffix='.tmp')
+  os.close(fd)
   try:
-    with os.fdopen(fd, 'w', newline='', encoding='utf-8') as f:
-      f.write(text)
-    os.chmod(tmp, _umask_mode())  # mkstemp creates 0600
+    write(tmp)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):
       os.unlink(tmp)
     raise
+
+
+def _atomic_write_text(path: str, text: str) -> None:
+  def write(tmp):
+    with open(tmp, 'w', newline='', encoding='utf-8') as f:
+      f.write(text)
+  _atomic(path, write)
 
 
 def _matplotlib():
@@ -280,20 +288,9 @@ def _atomic_savefig(fig, path_stem: str) -> List[str]:
   written = []
   for fmt in ('png', 'pdf'):
     path = f'{path_stem}.{fmt}'
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory,
-                               prefix='.' + os.path.basename(path),
-                               suffix='.tmp')
-    os.close(fd)
-    try:
-      fig.savefig(tmp, format=fmt, dpi=DPI, bbox_inches='tight',
-                  metadata={'CreationDate': None} if fmt == 'pdf' else None)
-      os.chmod(tmp, _umask_mode())  # mkstemp creates 0600
-      os.replace(tmp, path)
-    except BaseException:
-      if os.path.exists(tmp):
-        os.unlink(tmp)
-      raise
+    _atomic(path, lambda tmp, fmt=fmt: fig.savefig(
+        tmp, format=fmt, dpi=DPI, bbox_inches='tight',
+        metadata={'CreationDate': None} if fmt == 'pdf' else None))
     written.append(path)
   return written
 
