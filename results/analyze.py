@@ -239,7 +239,7 @@ def load_run(run_dir: str, level: str) -> Run:
 # Helpers: atomic writes, formatting.
 
 
-def _atomic(path: str, write: Callable[[str], None]) -> None:
+def atomic_write(path: str, write: Callable[[str], None]) -> None:
   """Calls ``write(tmp)`` on a temporary file beside ``path``, then renames it.
 
   The file gets the permissions of the umask (mkstemp creates 0600); nothing is
@@ -265,7 +265,7 @@ def _atomic_write_text(path: str, text: str) -> None:
   def write(tmp):
     with open(tmp, 'w', newline='', encoding='utf-8') as f:
       f.write(text)
-  _atomic(path, write)
+  atomic_write(path, write)
 
 
 def _matplotlib():
@@ -288,7 +288,7 @@ def _atomic_savefig(fig, path_stem: str) -> List[str]:
   written = []
   for fmt in ('png', 'pdf'):
     path = f'{path_stem}.{fmt}'
-    _atomic(path, lambda tmp, fmt=fmt: fig.savefig(
+    atomic_write(path, lambda tmp, fmt=fmt: fig.savefig(
         tmp, format=fmt, dpi=DPI, bbox_inches='tight',
         metadata={'CreationDate': None} if fmt == 'pdf' else None))
     written.append(path)

@@ -53,20 +53,12 @@ DPI = 200
 
 
 def _atomic_write_bytes(path: str, data: bytes) -> None:
-  directory = os.path.dirname(os.path.abspath(path))
-  fd, tmp = tempfile.mkstemp(dir=directory, prefix='.' + os.path.basename(path),
-                             suffix='.tmp')
-  try:
-    with os.fdopen(fd, 'wb') as f:
+  from results import analyze  # pylint: disable=g-import-not-at-top
+
+  def write(tmp):
+    with open(tmp, 'wb') as f:
       f.write(data)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-    raise
+  analyze.atomic_write(path, write)
 
 
 def read_config(run_dir: str) -> dict:
