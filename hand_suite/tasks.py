@@ -144,6 +144,7 @@ class Roll(composer.Task):
     self._steps = 0
     self._prev_angle = 0.0
     self._hinge_qpos = None
+    self._qpos = None
     self._ctrl = None
 
   @property
@@ -172,17 +173,19 @@ class Roll(composer.Task):
     """Control steps per episode."""
     return self._step_limit
 
-  def action_spec(self, physics):
-    names = [physics.bind(a).element_id for a in self._hand.actuators]
-    if names != list(range(len(names))):
-      raise RuntimeError('hand actuators are not the first in the model')
-    return super().action_spec(physics)
-
   def after_compile(self, physics, random_state):
     del random_state
+    # Composer's default action spec covers the model's actuators in model
+    # order; the hand's 9 must be exactly those, in the documented order.
+    ids = list(physics.bind(self._hand.actuators).element_id)
+    if ids != list(range(physics.model.nu)):
+      raise RuntimeError('the hand\'s muscles must be the only actuators of the '
+                         f'model, in hand order; got actuator ids {ids}')
     self._hinge_qpos = int(physics.bind(self._ball.hinge).qposadr)
-    ids = physics.bind(self._hand.actuators).element_id
-    self._ctrl = np.asarray(ids, dtype=np.intp)
+    # Views into MuJoCo's arrays, valid until the next compile (which calls
+    # this hook again): the per-step code indexes them directly.
+    self._qpos = physics.data.qpos
+    self._ctrl = physics.data.ctrl
 
   def initialize_episode(self, physics, random_state):
     for joints in (self._hand.joints, self._ball.joints):
@@ -194,13 +197,12 @@ class Roll(composer.Task):
       bound.qpos = np.where(limited, np.clip(qpos, lo, hi), qpos)
       bound.qvel = 0.0
     self._steps = 0
-    self._prev_angle = float(physics.data.qpos[self._hinge_qpos])
+    self._prev_angle = float(self._qpos[self._hinge_qpos])
 
   def before_step(self, physics, action, random_state):
-    del random_state
-    action = _check_action(action, len(self._ctrl))
-    physics.data.ctrl[self._ctrl] = action
-    self._prev_angle = float(physics.data.qpos[self._hinge_qpos])
+    del physics, random_state
+    self._ctrl[:] = _check_action(action, len(self._ctrl))
+    self._prev_angle = float(self._qpos[self._hinge_qpos])
 
   def after_step(self, physics, random_state):
     del random_state
@@ -208,7 +210,8 @@ class Roll(composer.Task):
 
   def get_reward(self, physics):
     """Rotation about +Y during the last control step / control timestep, rad/s."""
-    angle = physics.data.qpos[self._hinge_qpos]
+    del physics
+    angle = self._qpos[self._hinge_qpos]
     return float((angle - self._prev_angle) / self.control_timestep)
 
   def should_terminate_episode(self, physics):
