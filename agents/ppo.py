@@ -59,6 +59,7 @@ change the torch thread count: set ``torch.set_num_threads(1)`` in the caller.
 """
 
 import dataclasses
+import io
 import math
 import os
 import tempfile
@@ -444,6 +445,17 @@ def _value(x: torch.Tensor, vf_layers) -> torch.Tensor:
   return _mlp(x, vf_layers)[..., 0]
 
 
+def _normalize(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor,
+               clip: float) -> torch.Tensor:
+  """PPO1's observation filter: clip((x - mean) / std, -clip, clip)."""
+  return ((x - mean) / std).clamp_(-clip, clip)
+
+
+def _to_env_action(u: np.ndarray, low: np.ndarray, half_range: np.ndarray) -> np.ndarray:
+  """Maps policy actions in [-1, 1] (clipped) affinely onto [low, low + 2 half_range]."""
+  return low + (np.clip(u, -1.0, 1.0) + 1.0) * half_range
+
+
 _LOG_2PI = math.log(2.0 * math.pi)
 
 # Leaves are strided views into the flat buffer, so autograd notes (once) that their
@@ -698,12 +710,11 @@ def train_batched(envs: Sequence[Any], cfg: Optional[PPOConfig], total_steps: in
     term_buf[:] = False
     with torch.inference_mode():
       for t in range(t_len):
-        x = torch.from_numpy(obs_buf[t])
-        x = ((x - obs_mean) / obs_std).clamp_(-cfg.obs_clip, cfg.obs_clip)
+        x = _normalize(torch.from_numpy(obs_buf[t]), obs_mean, obs_std, cfg.obs_clip)
         mean = _policy_mean(x.unsqueeze(1), pi_layers, act_dim).squeeze(1).numpy()
         a = mean + act_std * noise[t]
         act_buf[t] = a
-        env_a = low + (np.clip(a, -1.0, 1.0) + 1.0) * half_range
+        env_a = _to_env_action(a, low, half_range)
         for i in range(n):
           ts = envs[i].step(env_a[i].reshape(act_shape))
           r = ts.reward
@@ -733,8 +744,8 @@ def train_batched(envs: Sequence[Any], cfg: Optional[PPOConfig], total_steps: in
     next_obs[end_buf] = final_obs[end_buf]
     with torch.no_grad():
       def value(o):
-        o = ((o - obs_mean.unsqueeze(1)) / obs_std.unsqueeze(1)).clamp_(-cfg.obs_clip, cfg.obs_clip)
-        return _value(o, vf_layers)
+        return _value(_normalize(o, obs_mean.unsqueeze(1), obs_std.unsqueeze(1), cfg.obs_clip),
+                      vf_layers)
       values = value(obs_t).T.numpy()  # (T, N)
       next_values = value(torch.from_numpy(
           np.ascontiguousarray(next_obs.transpose(1, 0, 2)))).T.numpy()
@@ -752,8 +763,8 @@ def train_batched(envs: Sequence[Any], cfg: Optional[PPOConfig], total_steps: in
       adv_t = (adv_t - adv_t.mean(1, keepdim=True)) / (adv_t.std(1, correction=0, keepdim=True) + 1e-8)
     ret_t = torch.from_numpy(np.ascontiguousarray(ret.T, dtype=np.float32))
     act_t = torch.from_numpy(np.ascontiguousarray(act_buf.transpose(1, 0, 2)))  # (N, T, A)
-    obs_n = ((obs_t - obs_mean.unsqueeze(1)) / obs_std.unsqueeze(1)).clamp_(
-        -cfg.obs_clip, cfg.obs_clip).contiguous()
+    obs_n = _normalize(obs_t, obs_mean.unsqueeze(1), obs_std.unsqueeze(1),
+                       cfg.obs_clip).contiguous()
     with torch.no_grad():
       old_logp = _gaussian_log_prob(act_t, _policy_mean(obs_n, pi_layers, act_dim),
                                     log_std.unsqueeze(1))
@@ -868,6 +879,14 @@ class Agent:
     self._half = 0.5 * (np.asarray(self.action_signature['maximum'], np.float64) - self._low)
     self._act_shape = tuple(self.action_signature['shape'])
     self._buf = np.zeros(obs_dim, np.float32)
+    self._pi_layers = self._params.layers('pi')
+    self._vf_layers = self._params.layers('vf')
+
+  def _observe(self, observation) -> torch.Tensor:
+    """The normalised observation as a (1, 1, D) tensor."""
+    flatten_observation(observation, self.observation_keys, out=self._buf)
+    return _normalize(torch.from_numpy(self._buf)[None, None], self._obs_mean,
+                      self._obs_std, self.config.obs_clip)
 
   def act(self, observation, deterministic: bool = False) -> np.ndarray:
     """Chooses an action for one observation.
@@ -880,26 +899,19 @@ class Agent:
       A float64 array in the env's action space (spec shape, within its bounds).
       Stochastic actions draw from ``agent.generator``.
     """
-    flatten_observation(observation, self.observation_keys, out=self._buf)
     with torch.inference_mode():
-      x = torch.from_numpy(self._buf)[None, None]
-      x = ((x - self._obs_mean) / self._obs_std).clamp(-self.config.obs_clip,
-                                                         self.config.obs_clip)
-      a = _policy_mean(x, self._params.layers('pi'), self._layout.act_dim)[0, 0]
+      a = _policy_mean(self._observe(observation), self._pi_layers,
+                       self._layout.act_dim)[0, 0]
       if not deterministic:
         a = a + torch.exp(self._params.t['log_std'][0]) * torch.randn(
             a.shape, generator=self.generator)
       a = a.numpy().astype(np.float64)
-    return (self._low + (np.clip(a, -1.0, 1.0) + 1.0) * self._half).reshape(self._act_shape)
+    return _to_env_action(a, self._low, self._half).reshape(self._act_shape)
 
   def value(self, observation) -> float:
     """The value estimate V(observation)."""
-    flatten_observation(observation, self.observation_keys, out=self._buf)
     with torch.inference_mode():
-      x = torch.from_numpy(self._buf)[None, None]
-      x = ((x - self._obs_mean) / self._obs_std).clamp(-self.config.obs_clip,
-                                                         self.config.obs_clip)
-      return float(_value(x, self._params.layers('vf'))[0, 0])
+      return float(_value(self._observe(observation), self._vf_layers)[0, 0])
 
   def check_env(self, env) -> None:
     """Raises ValueError naming what differs if ``env``'s specs differ from training."""
@@ -910,12 +922,8 @@ class Agent:
       raise ValueError('env spec differs from the one the agent was trained on: '
                        + '; '.join(diffs))
 
-  def save(self, path: str) -> None:
-    """Saves everything needed to act exactly as now (atomic: temp file + os.replace).
-
-    Args:
-      path: destination file (conventionally ``*.pt``).
-    """
+  def to_bytes(self) -> bytes:
+    """The contents of the file ``save`` writes."""
     state = dict(
         format=_FORMAT, config=self.config.to_dict(),
         observation_keys=[k if isinstance(k, str) else list(k) for k in self.observation_keys],
@@ -926,11 +934,22 @@ class Agent:
                         sumsq=torch.from_numpy(self._norm_state['sumsq']),
                         count=self._norm_state['count']),
         generator_state=self.generator.get_state())
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return buf.getvalue()
+
+  def save(self, path: str) -> None:
+    """Saves everything needed to act exactly as now (atomic: temp file + os.replace).
+
+    Args:
+      path: destination file (conventionally ``*.pt``).
+    """
+    data = self.to_bytes()
     directory = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(prefix='.tmp_agent_', dir=directory)
     try:
       with os.fdopen(fd, 'wb') as f:
-        torch.save(state, f)
+        f.write(data)
       os.replace(tmp, path)
     except BaseException:
       if os.path.exists(tmp):

@@ -536,19 +536,10 @@ def package_versions(extra: Sequence[str] = ()) -> Dict[str, str]:
                      ('mujoco', 'mujoco'), ('dm_control', 'dm-control'),
                      ('numpy', 'numpy'), ('absl', 'absl-py')) + tuple(
                          (e, e) for e in extra):
-    version = None
-    module = sys.modules.get(name)
-    if module is not None:
-      version = getattr(module, '__version__', None)
-    if version is None:
-      try:
-        version = importlib.metadata.version(dist)
-      except importlib.metadata.PackageNotFoundError:
-        try:
-          version = getattr(importlib.import_module(name), '__version__', None)
-        except Exception:  # pylint: disable=broad-except
-          version = None
-    out[name] = str(version) if version else 'unknown'
+    try:
+      out[name] = importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+      out[name] = 'unknown'
   return out
 
 
@@ -706,10 +697,6 @@ def make_env(domain: str, task: str, sensing: str, random: int):
   return suite.load(domain, task, task_kwargs={'random': random})
 
 
-def _control_timestep(env) -> float:
-  return float(env.control_timestep())
-
-
 def evaluate(agent, env, episodes: int, rotation_scale: Optional[float]) -> List[Dict]:
   """Runs deterministic episodes of a policy.
 
@@ -736,14 +723,6 @@ def evaluate(agent, env, episodes: int, rotation_scale: Optional[float]) -> List
 
 def _rotation(ret, scale):
   return float(ret) * scale if scale is not None else float('nan')
-
-
-def _config_dict(cfg) -> Dict[str, Any]:
-  if hasattr(cfg, 'to_dict'):
-    return cfg.to_dict()
-  if dataclasses.is_dataclass(cfg):
-    return dataclasses.asdict(cfg)
-  return dict(vars(cfg))
 
 
 def _failure(spec: RunSpec, error: str) -> Dict[str, Any]:
@@ -818,15 +797,8 @@ def run_group(specs: Sequence[RunSpec],
         last[i] = step
 
     start = time.time()
-    if len(members) == 1:
-      spec, env = members[0]
-      agents = [ppo.train(env, cfg, spec.total_steps, spec.seed,
-                          on_episode=lambda record: on_episode(0, record))]
-    else:
-      agents = ppo.train_batched([env for _, env in members], cfg,
-                                 members[0][0].total_steps,
-                                 [spec.seed for spec, _ in members],
-                                 on_episode=on_episode)
+    agents = ppo.train_batched([env for _, env in members], cfg, members[0][0].total_steps,
+                               [spec.seed for spec, _ in members], on_episode=on_episode)
     return agents, histories, time.time() - start
 
   members = build(specs)
@@ -860,16 +832,12 @@ def run_group(specs: Sequence[RunSpec],
 
 def _finish_run(spec, env, agent, history, train_time, group_len, cfg):
   """Evaluates a trained run and serialises its files."""
-  scale = _control_timestep(env) if spec.domain == HAND_DOMAIN else None
+  scale = float(env.control_timestep()) if spec.domain == HAND_DOMAIN else None
   episodes = [dict(episode=int(r['episode']), steps=int(r['steps']),
                    **{'return': float(r['return'])},
                    rotation_rad=_rotation(r['return'], scale),
                    wall_time_s=float(r['wall_time_s'])) for r in history]
-  with tempfile.TemporaryDirectory() as tmp:  # the policy as training left it
-    path = os.path.join(tmp, 'policy.pt')
-    agent.save(path)
-    with open(path, 'rb') as f:
-      policy = f.read()
+  policy = agent.to_bytes()  # the policy as training left it
   start = time.time()
   eval_rows = []
   if spec.eval_episodes:
@@ -888,8 +856,8 @@ def _finish_run(spec, env, agent, history, train_time, group_len, cfg):
       run_id=spec.run_id, domain=spec.domain, task=spec.task, sensing=spec.sensing,
       run_index=spec.index, total_steps=spec.total_steps, preset=spec.preset,
       eval_episodes=spec.eval_episodes, seed=spec.seed, env_seed=spec.env_seed,
-      eval_env_seed=spec.eval_seed, seed_rule=SEED_RULE, ppo_config=_config_dict(cfg),
-      control_timestep=_control_timestep(env), trained_in_group_of=group_len,
+      eval_env_seed=spec.eval_seed, seed_rule=SEED_RULE, ppo_config=cfg.to_dict(),
+      control_timestep=float(env.control_timestep()), trained_in_group_of=group_len,
       worker_host=socket.gethostname(), worker_versions=package_versions(),
       summary=summary)
   files = {
