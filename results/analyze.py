@@ -221,18 +221,22 @@ def load_run(run_dir: str, level: str) -> Run:
   Raises:
     ValueError: If a file is unreadable, malformed or has no rows.
   """
-  config_path = os.path.join(run_dir, 'config.json')
-  try:
-    with open(config_path) as f:
-      config = json.load(f)
-  except (OSError, json.JSONDecodeError) as e:
-    raise ValueError(f'{config_path}: not a readable JSON file ({e})') from e
+  config = read_json(os.path.join(run_dir, 'config.json'))
   episodes = _read_csv(os.path.join(run_dir, 'episodes.csv'), EPISODE_COLUMNS)
   if episodes['episode'].size == 0:
     raise ValueError(f'{run_dir}/episodes.csv has no episodes')
   evals = _read_csv(os.path.join(run_dir, 'eval.csv'), EVAL_COLUMNS)
   return Run(run_dir, level, config if isinstance(config, dict) else {},
              episodes, evals)
+
+
+def read_json(path: str):
+  """Reads a JSON file; ValueError (naming the file) if unreadable or malformed."""
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except (OSError, json.JSONDecodeError) as e:
+    raise ValueError(f'{path}: not a readable JSON file ({e})') from e
 
 
 # ---------------------------------------------------------------------------

@@ -35,7 +35,6 @@ with ``--fast`` (no shadows, reflections or skybox): a full 10 s episode at
 
 import csv
 import io
-import json
 import os
 import sys
 import tempfile
@@ -81,12 +80,9 @@ def read_config(run_dir: str) -> dict:
       raise ValueError(f'{run_dir} has no {name}; expected a run directory '
                        'DIR/<task>/<sensing>/run_<k>/ written by '
                        'run_experiment.py')
+  from results import analyze  # pylint: disable=g-import-not-at-top
   path = os.path.join(run_dir, 'config.json')
-  try:
-    with open(path) as f:
-      config = json.load(f)
-  except (OSError, json.JSONDecodeError) as e:
-    raise ValueError(f'{path}: not a readable JSON file ({e})') from e
+  config = analyze.read_json(path)
   if not isinstance(config, dict):
     raise ValueError(f'{path}: expected a JSON object')
   parts = os.path.normpath(os.path.abspath(run_dir)).split(os.sep)

@@ -86,14 +86,18 @@ def _muscle_start(env):
 # Muscles.
 
 
+def _muscle_case(finger):
+  """A freshly reset env, its physics, hand and the finger under test."""
+  env = _env()
+  _reset(env, 0)
+  hand = env.task.hand
+  return env, env.physics, hand, hand.fingers[finger]
+
+
 @pytest.mark.parametrize('finger,muscle', CASES, ids=CASE_IDS)
 def test_muscle_torque_direction(finger, muscle):
   """The generalised force of one fully active muscle, at mid-range."""
-  env = _env()
-  _reset(env, 0)
-  physics = env.physics
-  hand = env.task.hand
-  f = hand.fingers[finger]
+  env, physics, hand, f = _muscle_case(finger)
   with _no_gravity_no_contact(physics):
     _muscle_start(env)
     actuator = physics.bind(f.actuators[finger_lib.TENDONS.index(muscle)])
@@ -123,11 +127,7 @@ def test_muscle_moves_joints(finger, muscle):
   documented direction; `test_muscle_moves_single_joint` checks each joint
   alone, without the coupling.
   """
-  env = _env()
-  _reset(env, 0)
-  physics = env.physics
-  hand = env.task.hand
-  f = hand.fingers[finger]
+  env, physics, hand, f = _muscle_case(finger)
   with _no_gravity_no_contact(physics):
     joints = _muscle_start(env)
     start = np.array(joints.qpos)
@@ -147,11 +147,7 @@ def test_muscle_moves_joints(finger, muscle):
 @pytest.mark.parametrize('finger,muscle', CASES, ids=CASE_IDS)
 def test_muscle_moves_single_joint(finger, muscle):
   """As above, with the finger's other joint held (a huge armature), 0.05 s."""
-  env = _env()
-  _reset(env, 0)
-  physics = env.physics
-  hand = env.task.hand
-  f = hand.fingers[finger]
+  env, physics, hand, f = _muscle_case(finger)
   armature = physics.model.dof_armature.copy()
   try:
     with _no_gravity_no_contact(physics):
