@@ -465,18 +465,23 @@ def plan_runs(config: SweepConfig) -> List[RunSpec]:
 
 
 def plan_groups(specs: Sequence[RunSpec]) -> List[List[RunSpec]]:
-  """Collects runs into their planned groups, longest tasks first.
+  """Collects runs into their planned groups, in rounds of run index.
+
+  A group's members are fixed by run index, so the order in which groups are run
+  changes no result; it only decides what a sweep stopped part-way holds. Rounds
+  keep that balanced: runs 0-4 of every condition and level come before runs 5-9
+  of any.
 
   Args:
     specs: runs from `plan_runs`.
 
   Returns:
-    Groups in scheduling order (largest total_steps first, to shorten the makespan;
-    otherwise in plan order).
+    Groups in scheduling order: largest total_steps first (to shorten the
+    makespan), then by the index of their first run, then in plan order.
   """
   groups = {}
   for spec in specs:
     groups.setdefault(spec.group, []).append(spec)
   ordered = list(groups.values())
-  ordered.sort(key=lambda g: -g[0].total_steps)  # stable
+  ordered.sort(key=lambda g: (-g[0].total_steps, g[0].index))  # stable
   return ordered

@@ -89,6 +89,13 @@ def test_groups_are_fixed_by_index_and_survive_more_runs():
   assert [len(g) for g in groups] == [3, 3, 3]
 
 
+def test_groups_are_scheduled_in_rounds_of_run_index():
+  specs = config_lib.plan_runs(config_lib.make_config(
+      sensing='none,force', num_runs=4, group_size=2, results_dir='unused'))
+  order = [g[0].run_id for g in config_lib.plan_groups(specs)]
+  assert order == ['roll/none/0', 'roll/force/0', 'roll/none/2', 'roll/force/2']
+
+
 def test_task_kwargs_grid_names_conditions_readably():
   cfg = config_lib.make_config(tasks='roll_damped', sensing='none,force_null',
                                task_kwargs='hinge_stiffness=0,10,1e2;ball_mass=2.8',
