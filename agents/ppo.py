@@ -126,15 +126,15 @@ class PPOConfig:
   def modern(cls) -> 'PPOConfig':
     """PPO1's hyperparameters with the departures of SB3 / CleanRL (docs/ppo.md).
 
-    Observations normalised as SB3's VecNormalize (statistics updated every step,
-    the policy and the stored batch see the same normalised numbers), the Gaussian
-    in [-1, 1] mapped affinely onto the bounds, time-limit ends bootstrapped,
-    advantages standardised per minibatch with epsilon 1e-8, and every action drawn
-    by the policy of its own batch.
+    The Gaussian in [-1, 1] mapped affinely onto the bounds, time-limit ends
+    bootstrapped, advantages standardised per minibatch with epsilon 1e-8, and
+    every action drawn by the policy of its own batch. Observation normalisation
+    (``normalize_observations``) is left off: on the learner benchmark it made
+    cartpole/balance bimodal, in ours and in SB3's ``VecNormalize`` alike.
     """
     return dataclasses.replace(
         cls(), advantage_norm='minibatch', advantage_eps=1e-8, action_map='affine',
-        bootstrap_time_limit=True, normalize_observations=True, stale_first_action=False)
+        bootstrap_time_limit=True, normalize_observations=False, stale_first_action=False)
 
   @classmethod
   def preset(cls, name: str) -> 'PPOConfig':

@@ -11,11 +11,15 @@ separate 2x64 tanh MLPs with SB3's orthogonal initialisation (sqrt 2 hidden, 0.0
 policy head, 1 value head), log-std 0, Gaussian sampled in the action space and
 clipped to the bounds (the unclipped sample is stored).
 
-- ``paper``: no observation normalisation; every episode end is reported as
-  ``terminated`` (PPO1 bootstraps nothing).
-- ``modern``: VecNormalize(norm_obs, no reward normalisation, clip 10: our
-  normaliser is the same algorithm), actions rescaled to [-1, 1] (our affine map),
-  time-limit ends reported as ``truncated`` so SB3 bootstraps them.
+The preset's departures are read from our `PPOConfig` itself, so the two stay
+matched when a preset changes:
+
+- ``normalize_observations``: VecNormalize(norm_obs, no reward normalisation,
+  clip 10: our normaliser is the same algorithm); off in both presets;
+- ``action_map='affine'`` (``modern``): actions rescaled to [-1, 1];
+- ``bootstrap_time_limit`` (``modern``): time-limit ends reported as
+  ``truncated`` so SB3 bootstraps them; otherwise (``paper``) every episode end
+  is ``terminated`` (PPO1 bootstraps nothing).
 
 What SB3 cannot be told to do like PPO1 (docs/ppo.md lists these): it standardises
 advantages per minibatch (PPO1: per batch), uses torch's Adam (epsilon outside the
@@ -72,7 +76,7 @@ def sb3_ppo(dm_environment, seed, preset='paper', monitor=True):
   Args:
     dm_environment: a dm_env.Environment.
     seed: SB3's seed.
-    preset: 'paper' or 'modern' (see the module docstring).
+    preset: one of `ppo.PRESETS` (see the module docstring).
     monitor: wrap in SB3's Monitor so that episode returns reach `infos`.
 
   Returns:
@@ -86,21 +90,26 @@ def sb3_ppo(dm_environment, seed, preset='paper', monitor=True):
   from stable_baselines3 import PPO  # pylint: disable=g-import-not-at-top
   from stable_baselines3.common.monitor import Monitor  # pylint: disable=g-import-not-at-top
   from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize  # pylint: disable=g-import-not-at-top
-  if preset not in ('paper', 'modern'):
-    raise ValueError(f'Unknown preset {preset!r}; valid: paper, modern')
-  env = wrap(dm_environment, time_limit_terminal=(preset == 'paper'))
+  cfg = ppo.PPOConfig.preset(preset)  # ValueError naming the presets
+  env = wrap(dm_environment, time_limit_terminal=not cfg.bootstrap_time_limit)
   if monitor:
     env = Monitor(env)
-  if preset == 'modern':
+  if cfg.action_map == 'affine':
     env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
   venv = DummyVecEnv([lambda: env])
-  if preset == 'modern':
-    venv = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=10.0)
-  return PPO('MlpPolicy', venv, n_steps=256, batch_size=64, n_epochs=4,
-             learning_rate=lambda f: 1e-3 * f, clip_range=lambda f: 0.2 * f,
-             ent_coef=0.01, vf_coef=1.0, max_grad_norm=float('inf'), gae_lambda=0.95,
-             gamma=0.99, normalize_advantage=True,
-             policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]),
+  if cfg.normalize_observations:
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=cfg.obs_clip)
+  lr0, clip0 = cfg.learning_rate, cfg.clip_range
+  hidden = list(cfg.hidden_sizes)
+  return PPO('MlpPolicy', venv, n_steps=cfg.steps_per_batch, batch_size=cfg.minibatch_size,
+             n_epochs=cfg.epochs,
+             learning_rate=(lambda f: lr0 * f) if cfg.anneal_lr else lr0,
+             clip_range=(lambda f: clip0 * f) if cfg.anneal_clip else clip0,
+             ent_coef=cfg.entropy_coef, vf_coef=cfg.value_coef,
+             max_grad_norm=cfg.max_grad_norm or float('inf'), gae_lambda=cfg.gae_lambda,
+             gamma=cfg.gamma, normalize_advantage=True,
+             policy_kwargs=dict(net_arch=dict(pi=hidden, vf=hidden),
                                 activation_fn=torch.nn.Tanh, ortho_init=True,
-                                log_std_init=0.0, optimizer_kwargs=dict(eps=1e-5)),
+                                log_std_init=cfg.log_std_init,
+                                optimizer_kwargs=dict(eps=cfg.adam_eps)),
              seed=seed, device='cpu', verbose=0)

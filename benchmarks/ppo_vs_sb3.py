@@ -12,7 +12,10 @@ SB3 gets the preset's hyperparameters through ``benchmarks/gym_adapter.py``
 preset train together in one ``ppo.train_batched`` call per seed group.
 
 Resumable: each finished run (or seed group of ours) is one JSON file in
-``--out_dir``; a rerun skips them and only reports when nothing is left. Work is
+``--out_dir``, recording the preset's full `PPOConfig` (SB3's settings are
+derived from it); a rerun skips them and only reports when nothing is left. A
+run file of another config than the preset's current one is refused, naming the
+file, rather than mixed in. Work is
 ordered in rounds of ``--group`` seeds, each round covering every task, learner
 and preset, so a partial run still compares matched seeds.
 
@@ -129,6 +132,26 @@ def work_units(tasks, presets, learners, seeds, group):
   return units
 
 
+def preset_config(preset):
+  from agents import ppo  # pylint: disable=g-import-not-at-top
+  return ppo.PPOConfig.preset(preset).to_dict()
+
+
+def _read_run(path):
+  """A run file's dict; SystemExit naming the file if unreadable or of another config."""
+  try:
+    with open(path) as f:
+      d = json.load(f)
+    for field in ('task', 'preset', 'learner', 'returns'):
+      d[field]  # pylint: disable=pointless-statement
+  except (OSError, ValueError, KeyError, TypeError) as e:
+    raise SystemExit(f'{path}: unreadable run file ({e}); move it away and rerun') from None
+  if d.get('config') != preset_config(d['preset']):
+    raise SystemExit(f'{path}: a run of another {d["preset"]!r} config than the current '
+                     'preset; move it away and rerun')
+  return d
+
+
 def _write_json(path, obj):
   from agents import atomic  # pylint: disable=g-import-not-at-top
   atomic.atomic_write(path, json.dumps(obj))
@@ -137,7 +160,13 @@ def _write_json(path, obj):
 def run_all(a):
   os.makedirs(a.out_dir, exist_ok=True)
   units = work_units(a.tasks, a.presets, a.learners, list(range(a.seeds)), a.group)
-  todo = [u for u in units if not os.path.exists(_run_path(a.out_dir, *u))]
+  todo = []
+  for u in units:
+    path = _run_path(a.out_dir, *u)
+    if os.path.exists(path):
+      _read_run(path)
+    else:
+      todo.append(u)
   print(f'{len(units) - len(todo)} of {len(units)} work units already done in {a.out_dir}',
         flush=True)
   for k, (learner, task, preset, seeds) in enumerate(todo, 1):
@@ -149,7 +178,8 @@ def run_all(a):
     wall = time.perf_counter() - t0
     samples = len(seeds) * (-(-a.steps // 256) * 256)
     _write_json(_run_path(a.out_dir, learner, task, preset, seeds), dict(
-        learner=learner, task=task, preset=preset, seeds=list(seeds), steps=a.steps,
+        learner=learner, task=task, preset=preset, config=preset_config(preset),
+        seeds=list(seeds), steps=a.steps,
         wall_s=wall, samples_per_s=samples / wall, cpu=cpu_model(), versions=versions(),
         returns={str(s): r for s, r in returns.items()}))
     scores = [float(np.mean(r[-LAST:])) for r in returns.values()]
@@ -164,15 +194,10 @@ def load_scores(out_dir):
   for name in sorted(os.listdir(out_dir)):
     if not name.endswith('.json'):
       continue
-    path = os.path.join(out_dir, name)
-    try:
-      with open(path) as f:
-        d = json.load(f)
-      key = (d['task'], d['preset'], d['learner'])
-      for s, rets in d['returns'].items():
-        scores.setdefault(key, {})[int(s)] = float(np.mean(rets[-LAST:]))
-    except (OSError, ValueError, KeyError) as e:
-      raise SystemExit(f'{path}: unreadable run file ({e}); move it away and rerun') from None
+    d = _read_run(os.path.join(out_dir, name))
+    key = (d['task'], d['preset'], d['learner'])
+    for s, rets in d['returns'].items():
+      scores.setdefault(key, {})[int(s)] = float(np.mean(rets[-LAST:]))
   return scores
 
 

@@ -119,7 +119,10 @@ class Counter(dm_env.Environment):
 
 
 def _small_cfg(preset='paper', **kw):
+  """A preset on small batches; 'modern+obs_norm' is modern with the normaliser on."""
   d = dict(steps_per_batch=128, minibatch_size=32, epochs=2)
+  if preset == 'modern+obs_norm':
+    preset, d['normalize_observations'] = 'modern', True
   d.update(kw)
   return dataclasses.replace(ppo.PPOConfig.preset(preset), **d)
 
@@ -151,8 +154,8 @@ def test_presets_and_unknown_preset():
               'clip', False, False, 'batch', 0.0, True)
   m = ppo.PPOConfig.modern()
   assert (m.action_map, m.normalize_observations, m.bootstrap_time_limit,
-          m.advantage_norm, m.stale_first_action) == ('affine', True, True, 'minibatch', False)
-  assert dataclasses.replace(m, action_map='clip', normalize_observations=False,
+          m.advantage_norm, m.stale_first_action) == ('affine', False, True, 'minibatch', False)
+  assert dataclasses.replace(m, action_map='clip',
                              bootstrap_time_limit=False, advantage_norm='batch',
                              advantage_eps=0.0, stale_first_action=True) == cfg
   with pytest.raises(ValueError, match='paper, modern'):
@@ -402,7 +405,7 @@ def _stream(env):
   return np.array(acted), np.array(finals)
 
 
-@pytest.mark.parametrize('preset', ['paper', 'modern'])
+@pytest.mark.parametrize('preset', ['paper', 'modern', 'modern+obs_norm'])
 def test_policy_and_value_receive_exactly_the_emitted_observations(preset):
   envs, infos = _train_counter(preset)
   assert len(infos) == 4  # 3 batch boundaries
@@ -417,7 +420,7 @@ def test_policy_and_value_receive_exactly_the_emitted_observations(preset):
     # The observations acted on are the emitted ones, in order (the log also holds
     # the observation after the last step, which the next batch would act on).
     np.testing.assert_array_equal(obs, acted[:64])
-    if preset == 'paper':
+    if preset != 'modern+obs_norm':
       expect_in, expect_final = acted[:64], finals[:ends.sum()]
     else:  # VecNormalize's stream: every acted-on observation, normalised with
       # the statistics including itself; a final observation with those of the
@@ -521,7 +524,7 @@ def _train_group(preset, seeds, steps=384, **kw):
   return rets, [_params(a) for a in agents]
 
 
-@pytest.mark.parametrize('preset', ['paper', 'modern'])
+@pytest.mark.parametrize('preset', ['paper', 'modern', 'modern+obs_norm'])
 def test_same_group_twice_is_bit_identical_and_another_seed_differs(preset):
   """Same seeds, composition, machine and thread count: identical bits."""
   r1, p1 = _train_group(preset, [5, 6, 7])
@@ -542,9 +545,9 @@ def test_batched_member_equals_its_solo_run_to_float_tolerance():
   parameters by ~1e-3 per update, and another seed by ~1e-1.
   """
   seeds = [11, 12, 13]
-  rets, params = _train_group('modern', seeds)
+  rets, params = _train_group('modern+obs_norm', seeds)
   for i, s in enumerate(seeds):
-    solo_rets, solo_params = _train_group('modern', [s])
+    solo_rets, solo_params = _train_group('modern+obs_norm', [s])
     np.testing.assert_allclose(solo_rets[0], rets[i], rtol=1e-4)
     torch.testing.assert_close(solo_params[0], params[i], rtol=0, atol=1e-4)
   assert float((params[0] - params[1]).abs().max()) > 1e-2
@@ -568,7 +571,7 @@ def test_batched_envs_must_match():
 # ------------------------------------------------------------------ save / load
 
 
-@pytest.mark.parametrize('preset', ['paper', 'modern'])
+@pytest.mark.parametrize('preset', ['paper', 'modern', 'modern+obs_norm'])
 def test_save_load_act_identical(tmp_path, monkeypatch, preset):
   env = PointMass(seed=2)
   agent = ppo.train(env, _small_cfg(preset), 256, 0)
