@@ -134,8 +134,10 @@ def _brackets(ax, levels: Sequence[str], positions, pair_rows: Sequence[dict],
               holm_key: Optional[str] = 'p_student_holm') -> int:
   """Draws p-value brackets over the boxes; returns how many were drawn."""
   index = {lv: i for i, lv in enumerate(levels)}
+  nulls = measures_lib.NULL_OF
   shown = [p for p in pair_rows
-           if len(levels) <= 3 or measures_lib.BASELINE in (p['level_x'], p['level_y'])]
+           if len(levels) <= 3 or measures_lib.BASELINE in (p['level_x'], p['level_y'])
+           or nulls.get(p['level_x']) == p['level_y']]
   shown.sort(key=lambda p: (abs(index[p['level_x']] - index[p['level_y']]),
                             min(index[p['level_x']], index[p['level_y']])))
   step = 0.09 * span
@@ -201,7 +203,8 @@ def final_box(cond: measures_lib.Condition, measure: str, title: str,
   if len(levels) > 1:
     _brackets(ax, levels, positions, pair_rows, top, span)
     tests = ('; two-sided Student\'s t p-values (Holm-adjusted across pairs)'
-             + ('; pairs with none shown' if len(levels) > 3 else ''))
+             + ('; pairs with none (and each null with its level) shown'
+                if len(levels) > 3 else ''))
   else:
     tests = '; one sensing level: no comparison'
   _legend_below(fig, ax, handles)

@@ -45,10 +45,13 @@ LEVEL_LABELS = {
     'none': 'none (no touch)',
     'touch': 'touch (1D normal force)',
     'force': 'force (3D force vector)',
-    'touch_null': 'touch_null (touch specs, no signal)',
-    'force_null': 'force_null (force specs, no signal)',
+    'touch_null': 'touch_null (touch values, no information)',
+    'force_null': 'force_null (force values, no information)',
 }
 BASELINE = 'none'
+# Null controls: the real level each one imitates (same spec, same marginal
+# distribution of readings, no information about the current state).
+NULL_OF = {'touch_null': 'touch', 'force_null': 'force'}
 
 
 class AnalysisError(ValueError):

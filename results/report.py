@@ -37,6 +37,10 @@ def verdict(title: str, levels: List[dict], pairs: List[dict]) -> str:
   Returns:
     A Markdown list item.
   """
+  nulls = measures_lib.NULL_OF
+  controls = [p for p in pairs if tables.family(p['level_x'], p['level_y']) == 'control']
+  levels = [r for r in levels if r['level'] not in nulls] or levels
+  pairs = [p for p in pairs if tables.family(p['level_x'], p['level_y']) == 'primary']
   if len(levels) < 2:
     return (f'- **{title}**: only one level ({levels[0]["level"]}, '
             f'N={levels[0]["n"]}, mean {tables.fmt(levels[0]["mean"])}): nothing to '
@@ -68,9 +72,15 @@ def verdict(title: str, levels: List[dict], pairs: List[dict]) -> str:
         f'over {other} (mean {tables.fmt(means[other])}) it {sig} (Student '
         f'p={tables.fmt_p(raw)}, Holm {tables.fmt_p(adj)}; '
         f'P(better)={tables.fmt(p_better, 2)}{disagree})')
-  return (f'- **{title}**: `{best["level"]}` has the highest mean '
+  text = (f'- **{title}**: `{best["level"]}` has the highest mean '
           f'({tables.fmt(best["mean"])}, IQM {tables.fmt(best["iqm"])}, '
           f'N={best["n"]}); ' + '; '.join(parts) + '.')
+  if controls:
+    text += ' Null controls (Holm within the control pairs): ' + '; '.join(
+        f'{p["level_x"]} − {p["level_y"]} = {tables.fmt(p["mean_diff"])} '
+        f'(Student p={tables.fmt_p(p["p_student"])}, Holm '
+        f'{tables.fmt_p(p["p_student_holm"])})' for p in controls) + '.'
+  return text
 
 
 def _header(manifest: Optional[dict], n_resamples: int, seed: int) -> List[str]:

@@ -8,7 +8,11 @@ apply to a kind are empty; floats are written exactly (``repr``).
 For a pair, ``level_x`` is the later level in the display order (none, touch, force,
 touch_null, force_null, others) and ``level_y`` the earlier; differences, t
 statistics, Hedges' g and P(X>Y) are oriented so that positive (above 1/2) means x is
-better. Holm's adjustment runs across the pairs of one measure, per test.
+better. Holm's adjustment runs across the pairs of one measure, per test and per
+family: the pairs of the real levels (none, touch, force, others) form the primary
+family; a null control is compared with the real level it imitates and with none,
+and those pairs form the control family, so adding controls to a sweep leaves the
+primary p-values as they were.
 
 Every bootstrap draws from its own generator, seeded by (seed, condition, measure,
 level), so a table is a function of the raw files and the seed alone.
@@ -83,10 +87,39 @@ def level_rows(cond: measures_lib.Condition, measure: str, n_resamples: int,
   return rows
 
 
+def family(x_level: str, y_level: str) -> str:
+  """'control' for a pair with a null-control level, else 'primary'."""
+  nulls = measures_lib.NULL_OF
+  return 'control' if x_level in nulls or y_level in nulls else 'primary'
+
+
 def pairs(levels: Sequence[str]) -> List[tuple]:
-  """(x, y) for every pair of levels, y earlier in the display order."""
+  """The (x, y) pairs compared, y earlier in the display order.
+
+  Every pair of real levels; each null control against the real level it
+  imitates and against none, when those are present.
+  """
   levels = list(levels)
-  return [(x, y) for i, y in enumerate(levels) for x in levels[i + 1:]]
+  nulls = measures_lib.NULL_OF
+  out = []
+  for i, y in enumerate(levels):
+    for x in levels[i + 1:]:
+      null = x if x in nulls else y if y in nulls else None
+      other = y if null == x else x
+      if (null is None or (other not in nulls and other in (
+          nulls[null], measures_lib.BASELINE))):
+        out.append((x, y))
+  return out
+
+
+def _holm_by_family(rows: List[dict]) -> None:
+  """Adds p_<test>_holm to pair rows, adjusting within each family."""
+  for fam in ('primary', 'control'):
+    members = [r for r in rows if family(r['level_x'], r['level_y']) == fam]
+    for test in TESTS:
+      adjusted = stats.holm([r[f'p_{test}'] for r in members])
+      for r, p in zip(members, adjusted):
+        r[f'p_{test}_holm'] = float(p)
 
 
 def pair_rows(cond: measures_lib.Condition, measure: str) -> List[dict]:
@@ -111,10 +144,7 @@ def pair_rows(cond: measures_lib.Condition, measure: str) -> List[dict]:
           'p_mannwhitney', 'hedges_g')})
       row['prob_improvement'] = stats.probability_of_improvement(x, y)
     rows.append(row)
-  for test in TESTS:
-    adjusted = stats.holm([r[f'p_{test}'] for r in rows])
-    for r, p in zip(rows, adjusted):
-      r[f'p_{test}_holm'] = float(p)
+  _holm_by_family(rows)
   return rows
 
 
@@ -247,7 +277,12 @@ def stats_md(cond: measures_lib.Condition, tables: Dict[str, dict]) -> str:
       'All finished runs are kept. Means carry percentile bootstrap 95% CIs over '
       'runs; IQM = mean of the middle 50% of runs; the CI of X − Y is Welch\'s '
       't interval. Tests are two-sided; Holm adjusts across the pairs of one measure '
-      'and one test. Hedges\' g and P(X>Y) (ties count ½; = U / (N_X N_Y)) are '
+      'and one test' + (
+          ' within a family (the pairs of real levels; the null-control pairs, each '
+          'null level against the level it imitates and against none)'
+          if any(family(r['level_x'], r['level_y']) == 'control'
+                 for m in tables.values() for r in m['pairs']) else '') +
+      '. Hedges\' g and P(X>Y) (ties count ½; = U / (N_X N_Y)) are '
       'positive / above ½ when X is better.'
       + (f' Radians = return × {cond.timing.dt:g} s; rad/s = radians / '
          f'{cond.timing.trial_s:g} s trial ({cond.timing.source}).' if has_rad

@@ -406,3 +406,35 @@ def test_bad_flag_is_one_line():
   assert result.stderr.strip().splitlines() == [
       'analyze: error: flag --trim=paper: value should be one of <none|authors> '
       '(see --helpshort)']
+
+
+def test_null_controls_form_their_own_holm_family(tmp_path):
+  """Adding null levels leaves the primary pairs as they were; controls are compared
+  with the level they imitate and with none, and adjusted among themselves."""
+  real = ('none', 'touch', 'force')
+  shift = {'none': 0, 'touch': 300, 'force': 600, 'touch_null': 50, 'force_null': 900}
+  with_nulls = write_condition(str(tmp_path / 'a'), 'roll', 'roll', n_runs=6,
+                               levels=real + ('touch_null', 'force_null'), shift=shift)
+  without = write_condition(str(tmp_path / 'b'), 'roll', 'roll', n_runs=6, levels=real,
+                            shift=shift)
+  for root in (with_nulls, without):
+    analyze.analyze(root, n_resamples=N_RESAMPLES, formats=PNG)
+  pairs = lambda root: {(r['measure'], r['level_x'], r['level_y']): r for r in _rows(
+      os.path.join(root, 'roll_stats.csv')) if r['kind'] == 'pair'}
+  a, b = pairs(with_nulls), pairs(without)
+  assert {k: v for k, v in a.items() if k in b} == b  # primary rows unchanged
+  controls = sorted((x, y) for m, x, y in a if m == 'last10' and (m, x, y) not in b)
+  assert controls == sorted([('touch_null', 'none'), ('force_null', 'none'),
+                             ('touch_null', 'touch'), ('force_null', 'force')])
+  raw = sorted(float(a[('last10',) + c]['p_student']) for c in controls)
+  adjusted = sorted(float(a[('last10',) + c]['p_student_holm']) for c in controls)
+  # Holm over the 4 control pairs: the smallest p times 4, the next times 3 (monotone).
+  assert adjusted[0] == pytest.approx(min(1.0, 4 * raw[0]))
+  assert adjusted[1] == pytest.approx(min(1.0, max(4 * raw[0], 3 * raw[1])))
+  report = open(os.path.join(with_nulls, 'REPORT.md'), encoding='utf-8').read()
+  summary = report.split('## Power')[0]
+  # force_null has the highest mean, but the verdict is about the real levels.
+  assert '`force` has the highest mean' in summary and '`force_null` has' not in summary
+  assert 'Null controls (Holm within the control pairs): ' in summary
+  assert 'within a family' in open(os.path.join(with_nulls, 'roll_stats.md'),
+                                   encoding='utf-8').read()
