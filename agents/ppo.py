@@ -44,6 +44,7 @@ in the caller for reproducible numbers.
 import dataclasses
 import io
 import math
+import pickle
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
@@ -1085,7 +1086,12 @@ def load(path: str, env=None) -> Agent:
   except FileNotFoundError:
     raise
   except Exception as e:  # torch raises many types for a damaged file  # pylint: disable=broad-except
-    raise ValueError(f'{path} is not a readable agent file ({type(e).__name__}: {e}); '
+    # torch's unpickling message advises weights_only=False, which is wrong
+    # (and unsafe) here: name the kind of damage instead.
+    lines = str(e).strip().splitlines()
+    detail = ('not a torch file as Agent.save writes it'
+              if isinstance(e, pickle.UnpicklingError) or not lines else lines[0])
+    raise ValueError(f'{path} is not a readable agent file ({type(e).__name__}: {detail}); '
                      'retrain or restore it') from None
   if not isinstance(state, dict) or state.get('format') != _FORMAT:
     found = state.get('format') if isinstance(state, dict) else type(state).__name__

@@ -621,6 +621,8 @@ def test_load_damaged_empty_or_foreign_file_raises_value_error_naming_it(tmp_pat
     with pytest.raises(ValueError) as e:
       ppo.load(path)
     assert path in str(e.value), (name, str(e.value))
+    # One line, and not torch's advice to load with weights_only=False.
+    assert '\n' not in str(e.value) and 'weights_only' not in str(e.value), name
   with pytest.raises(FileNotFoundError):
     ppo.load(str(tmp_path / 'missing.pt'))
 
