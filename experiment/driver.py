@@ -247,14 +247,21 @@ def run_sweep(config: SweepConfig, flags: Optional[Mapping[str, Any]] = None,
     bar.refresh()
 
   stopped = lambda: state['write_error'] is not None  # pylint: disable=unnecessary-lambda-assignment
+  interrupted = True
   try:
     if tasks and config.launcher == 'ray':
       launchers.launch_ray(tasks, config.workers, config.ray_address, config.results_dir,
                            faults, handle, stopped)
     elif tasks:
       launchers.launch_local(tasks, config.workers, faults, handle, stopped)
+    interrupted = False
   finally:
     bar.close()
+    try:
+      manifest.record_end(config.results_dir, time.time() - start, len(finished),
+                          len(failed), samples[0], interrupted)
+    except (OSError, ValueError, KeyError, IndexError) as e:
+      log(f'warning: could not record the end of this sweep in its manifest: {e}')
   for run_id in needed:
     if run_id not in resolved:
       failed[run_id] = 'not started: the sweep stopped after a write error'

@@ -11,6 +11,7 @@ its `config`: they are taken from its flags and its runs' config.json.
 """
 
 import datetime
+import json
 import os
 import platform
 import socket
@@ -207,6 +208,24 @@ def write(config: SweepConfig, old: Optional[Mapping[str, Any]],
   layout.atomic_write(os.path.join(config.results_dir, layout.MANIFEST),
                       layout.json_text(manifest))
   return manifest
+
+
+def record_end(results_dir: str, wall_time_s: float, runs_finished: int, runs_failed: int,
+               samples: int, interrupted: bool) -> None:
+  """Adds how this sweep ended to its entry (the last) of the manifest's history.
+
+  Wall time and training samples per sweep are what a results report quotes.
+  """
+  path = os.path.join(results_dir, layout.MANIFEST)
+  with open(path, encoding='utf-8') as f:
+    manifest = json.load(f)
+  entry = manifest['history'][-1]
+  entry.update(
+      ended=datetime.datetime.now().astimezone().isoformat(timespec='seconds'),
+      wall_time_s=round(float(wall_time_s), 1), runs_finished=int(runs_finished),
+      runs_failed=int(runs_failed), training_samples=int(samples),
+      interrupted=bool(interrupted))
+  layout.atomic_write(path, layout.json_text(manifest))
 
 
 def differences_from_recorded(manifest: Mapping[str, Any]) -> List[str]:

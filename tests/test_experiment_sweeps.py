@@ -209,6 +209,11 @@ def test_smoke_layout_config_and_manifest(smoke):
   from agents import ppo  # pylint: disable=g-import-not-at-top
   assert m['config']['ppo_config'] == ppo.PPOConfig.paper().to_dict()
   assert m['flags']['num_runs'] == 2
+  end = m['history'][-1]  # how the sweep ended, for the reports' wall times
+  assert (end['runs_finished'], end['runs_failed'], end['interrupted']) == (4, 0, False)
+  assert end['training_samples'] == sum(
+      int(layout.read_episodes(run_dir(out, r))['steps'][-1]) for r in SMOKE_IDS)
+  assert 0 < end['wall_time_s'] and end['ended'] >= end['started']
   no_staging_left(out)
 
 
