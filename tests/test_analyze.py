@@ -438,3 +438,45 @@ def test_null_controls_form_their_own_holm_family(tmp_path):
   assert 'Null controls (Holm within the control pairs): ' in summary
   assert 'within a family' in open(os.path.join(with_nulls, 'roll_stats.md'),
                                    encoding='utf-8').read()
+
+
+def test_study_report_states_each_claim_from_the_runs(tmp_path):
+  """results.study on a synthetic reference: verdicts by its rules, numbers as analyze's."""
+  from results import study  # pylint: disable=g-import-not-at-top
+  ref = tmp_path / 'reference'
+  shift = {'none': 0, 'touch': 0, 'force': 1500, 'touch_null': 0, 'force_null': 0}
+  write_condition(str(ref / 'roll'), 'roll', 'roll', n_runs=8, shift=shift,
+                  levels=('none', 'touch', 'force', 'touch_null', 'force_null'))
+  write_condition(str(ref / 'roll_damped'), 'roll_damped', 'roll_damped', n_runs=8,
+                  shift={'none': 0, 'touch': 0, 'force': 0})
+  proc = subprocess.run([sys.executable, '-m', 'results.study', f'--reference_dir={ref}'],
+                        capture_output=True, text=True, cwd=REPO, timeout=300,
+                        env=dict(os.environ, PYTHONPATH=REPO), check=False)
+  assert proc.returncode == 0, proc.stderr
+  text = (ref / 'REPORT.md').read_text(encoding='utf-8')
+  rows = {tuple(c.strip() for c in line.split('|')[1:4]): line for line in text.splitlines()
+          if line.startswith('| C')}
+  assert '**confirmed**' in rows[('C1', '`roll`', 'force − none (N 8/8)')]
+  assert '**not confirmed**' in rows[('C1', '`roll_damped`', 'force − none (N 8/8)')]
+  assert 'not run yet' in rows[('C3', '`roll_spring`', 'touch − none, force')]
+  # touch ~ none while force is 15 rad/s better: a benefit like force's is excluded.
+  assert '**confirmed**' in rows[('C2', '`roll`', 'touch − none (N 8/8)')]
+  # The same p-value as the sweep's own stats table.
+  analyze.analyze(str(ref / 'roll'), n_resamples=N_RESAMPLES, formats=PNG)
+  csv_p = [r['p_student'] for r in _rows(str(ref / 'roll' / 'roll_stats.csv'))
+           if (r['measure'], r['kind'], r['level_x'], r['level_y']) ==
+           ('last10', 'pair', 'force', 'none')][0]
+  cond = study.load(str(ref))['roll'].conditions['roll']
+  assert study.compare(cond, 'force', 'none').p == float(csv_p)
+  assert study.compare(cond, 'none', 'force').diff == -study.compare(cond, 'force',
+                                                                      'none').diff
+  assert '`roll`:' in text.split('## Information')[1].split('## Along')[0]
+  assert study.write_report(str(ref)) == text  # a function of the run files alone
+  bad = subprocess.run([sys.executable, '-m', 'results.study',
+                        f'--reference_dir={tmp_path / "missing"}'], capture_output=True,
+                       text=True, cwd=REPO, timeout=300, env=dict(os.environ, PYTHONPATH=REPO),
+                       check=False)
+  assert bad.returncode != 0
+  assert bad.stderr.strip().splitlines() == [
+      f'study: error: {tmp_path / "missing"} is not a directory; give the directory '
+      'holding the sweeps (--reference_dir)']
