@@ -95,9 +95,9 @@ RULES_TEXT = (
     'pairs of real levels of the sweep, α = 0.05. "Beats" (C1) is confirmed when the '
     'difference is positive with Holm p < 0.05, contradicted when it is negative with '
     'Holm p < 0.05, and otherwise not confirmed. "Does not beat" (C2) is contradicted '
-    'when touch beats none with Holm p < 0.05, confirmed when the upper end of the 95% '
-    'CI of touch − none lies below the force − none difference of the same sweep (a '
-    'benefit as large as force\'s is excluded), and otherwise not confirmed '
+    'when touch beats none with Holm p < 0.05, confirmed when force beats none there '
+    '(C1) and the upper end of the 95% CI of touch − none lies below the force − none '
+    'difference (a benefit as large as force\'s is excluded), and otherwise not confirmed '
     '(inconclusive). "Worse than both" (C3) is confirmed when both differences are '
     'negative with Holm p < 0.05 and contradicted when either is positive with Holm '
     f'p < 0.05. "Close to significantly better" (C4) is confirmed when the difference '
@@ -182,7 +182,8 @@ def verdict(claim: Claim, comps: List[Comparison],
   if claim.rule == 'not_better':
     if c.significant and c.diff > 0:
       return 'contradicted'
-    if force_effect is not None and force_effect.diff > 0 and c.hi < force_effect.diff:
+    if (force_effect is not None and force_effect.significant and force_effect.diff > 0
+        and c.hi < force_effect.diff):
       return 'confirmed'
     return 'not confirmed (inconclusive)'
   if claim.rule == 'worse_than_both':
