@@ -230,13 +230,14 @@ def compare(ours, sb3):
 
 def report(out_dir):
   scores = load_scores(out_dir)
-  files = [f for f in os.listdir(out_dir) if f.endswith('.json')]
-  info = {}
-  if files:
-    with open(os.path.join(out_dir, files[0])) as f:
+  files = sorted(f for f in os.listdir(out_dir) if f.endswith('.json'))
+  info, cpus = {}, set()
+  for name in files:
+    with open(os.path.join(out_dir, name)) as f:
       d = json.load(f)
-    info = dict(cpu=d['cpu'], versions=d['versions'], steps=d['steps'])
-  print(f'CPU of the runs: {info.get("cpu", "?")}; of this report: {cpu_model()}')
+    cpus.add(d['cpu'])
+    info = dict(versions=d['versions'], steps=d['steps'])
+  print(f'CPU of the runs: {"; ".join(sorted(cpus)) or "?"}; of this report: {cpu_model()}')
   print('versions: ' + ', '.join(f'{k} {v}' for k, v in info.get('versions', versions()).items()))
   print(f'samples per run: {info.get("steps")} (rounded up to whole 256-step batches); '
         f'score: mean return of the last {LAST} training episodes; 95% t intervals')
