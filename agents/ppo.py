@@ -1065,6 +1065,95 @@ class Agent:
     atomic.atomic_write(path, self.to_bytes())
 
 
+class BatchedPolicy:
+  """Deterministic actions of N trained agents from one batched forward.
+
+  The agents' parameter rows are stacked into (N, in, out) layers and applied with
+  the same ``torch.baddbmm`` kernels as training acts with, so member i's action
+  is ``agents[i].act(observation, deterministic=True)`` up to the rounding of the
+  batched kernels (identical to N=1 on some CPUs, ~1e-7 apart on others; see the
+  module docstring). Observations are flattened and normalised per member exactly
+  as ``Agent.act`` does. The agents' current parameters are copied at
+  construction: build a new one after changing them.
+
+  Args:
+    agents: N ``Agent`` with the same config and the same observation and action
+      specs (e.g. the members of one ``train_batched`` group).
+
+  Raises:
+    ValueError: no agents, or their configs or specs differ.
+  """
+
+  def __init__(self, agents: Sequence['Agent']):
+    agents = list(agents)
+    if not agents:
+      raise ValueError('BatchedPolicy needs at least one agent')
+    first = agents[0]
+    for j, a in enumerate(agents[1:], 1):
+      if a.config != first.config:
+        raise ValueError(f'agents[{j}] has another config than agents[0]')
+      diffs = _spec_differences(first.observation_signature, first.action_signature,
+                                a.observation_signature, a.action_signature)
+      if a.observation_keys != first.observation_keys:
+        diffs.append('observation keys differ')
+      if diffs:
+        raise ValueError(f'agents[{j}] spec differs from agents[0]: ' + '; '.join(diffs))
+    self.config, self.n = first.config, len(agents)
+    self._keys = first.observation_keys
+    self._layout = first._layout  # pylint: disable=protected-access
+    flat = torch.cat([a._params.flat.detach() for a in agents])  # pylint: disable=protected-access
+    self._pi_layers = _Params(self._layout, flat, with_grad=False).layers('pi')
+    self._normalizer = None
+    if first.config.normalize_observations:
+      self._normalizer = ObsNormalizer(self.n, self._layout.obs_dim, first.config.obs_clip)
+      for i, a in enumerate(agents):
+        norm = a._normalizer  # pylint: disable=protected-access
+        self._normalizer.mean[i], self._normalizer.var[i] = norm.mean[0], norm.var[0]
+        self._normalizer.count[i] = norm.count[0]
+    self._low, self._high = first._low, first._high  # pylint: disable=protected-access
+    self._act_shape = first._act_shape  # pylint: disable=protected-access
+    self._buf = np.zeros((self.n, self._layout.obs_dim), np.float32)
+
+  def act(self, observations: Sequence[Any]) -> List[Optional[np.ndarray]]:
+    """Deterministic actions for one observation per member.
+
+    Args:
+      observations: N TimeStep observations, in member order; None for a member
+        that needs no action this call (e.g. its episodes are over).
+
+    Returns:
+      N float64 arrays in the env's action space (spec shape, within its bounds),
+      None where the observation was None.
+    """
+    if len(observations) != self.n:
+      raise ValueError(f'need {self.n} observations (None for members without), got '
+                       f'{len(observations)}')
+    buf = self._buf
+    for i, obs in enumerate(observations):
+      if obs is None:
+        buf[i] = 0.0  # computed and discarded: members do not mix in a batched forward
+      else:
+        flatten_observation(obs, self._keys, out=buf[i])
+    x = buf if self._normalizer is None else self._normalizer.normalize(buf)
+    with torch.inference_mode():
+      mean = _policy_mean(torch.from_numpy(x.copy()).unsqueeze(1), self._pi_layers,
+                          self._layout.act_dim)[:, 0]
+      u = mean.numpy().astype(np.float64)
+    env_a = _to_env_action(u, self.config, self._low, self._high)
+    return [None if obs is None else env_a[i].reshape(self._act_shape)
+            for i, obs in enumerate(observations)]
+
+
+def act_batched(agents: Sequence['Agent'], observations: Sequence[Any]
+                ) -> List[Optional[np.ndarray]]:
+  """``BatchedPolicy(agents).act(observations)``: deterministic actions of N agents.
+
+  For many steps build one ``BatchedPolicy`` and call its ``act`` (this re-stacks
+  the parameters on every call).
+  """
+  return BatchedPolicy(agents).act(observations)
+
+
 def load(path: str, env=None) -> Agent:
   """Loads an Agent saved by ``Agent.save``.
 

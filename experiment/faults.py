@@ -4,10 +4,14 @@ The environment variable `HAND_SUITE_TEST_FAULT` (read by the driver, passed to 
 workers) is a comma list of `<condition>/<sensing>/<k>:<kind>`, e.g.
 `roll/none/1:raise,roll/force/0:exit`. `raise` makes that run's training env raise
 `RuntimeError` on its first step; `exit` makes the worker process that holds the run
-call `os._exit(3)` before training. Not for normal use.
+call `os._exit(3)` before training; `stall` makes the worker wait (up to
+`STALL_SECONDS`) before it hands back that run's result, so a test can interrupt a
+sweep between two runs of one group (their evaluation is batched, so they finish
+together). Not for normal use.
 """
 
 import os
+import time
 from typing import Dict, Mapping, Optional
 
 import dm_env
@@ -16,8 +20,9 @@ from experiment.config import SweepError
 from experiment.config import split_list
 
 FAULT_ENV_VAR = 'HAND_SUITE_TEST_FAULT'
-FAULT_KINDS = ('raise', 'exit')
+FAULT_KINDS = ('raise', 'exit', 'stall')
 FAULT_EXIT_CODE = 3
+STALL_SECONDS = 600
 
 
 def parse_faults(text: Optional[str]) -> Dict[str, str]:
@@ -46,6 +51,11 @@ def exit_if_faulted(run_ids, faults: Mapping[str, str]) -> None:
   """Ends this process at once (exit code 3) if one of `run_ids` has an 'exit' fault."""
   if any(faults.get(r) == 'exit' for r in run_ids):
     os._exit(FAULT_EXIT_CODE)  # pylint: disable=protected-access
+
+
+def stall() -> None:
+  """Waits `STALL_SECONDS` (fault kind 'stall'; the test interrupts the sweep meanwhile)."""
+  time.sleep(STALL_SECONDS)
 
 
 class FaultyEnv(dm_env.Environment):

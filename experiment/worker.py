@@ -126,6 +126,68 @@ def evaluate(agent, env, episodes: int, rotation_scale: Optional[float],
   return rows
 
 
+def evaluate_batched(agents, envs, episodes: Sequence[int], rotation_scale: Optional[float],
+                     on_episode: Optional[Callable[[int, int], None]] = None
+                     ) -> List[List[Dict[str, float]]]:
+  """`evaluate` for N trained agents at once, one batched policy forward per step.
+
+  Each env is reset and stepped exactly as `evaluate` does it alone (the same calls
+  in the same order per env), so member i's rows are `evaluate(agents[i], envs[i],
+  ...)`'s up to the rounding of the batched kernels (see `ppo.BatchedPolicy`).
+  Members whose episodes end at different steps are handled: a member whose
+  episodes are all done is no longer stepped.
+
+  Args:
+    agents: N `ppo.Agent` of one config and spec (e.g. one training group).
+    envs: N dm_env.Environments, one per agent (each its own seed).
+    episodes: N episode counts.
+    rotation_scale: as for `evaluate`.
+    on_episode: called as on_episode(member_index, steps) after each episode.
+
+  Returns:
+    N lists of rows, as `evaluate` returns them.
+  """
+  from agents import ppo  # pylint: disable=g-import-not-at-top
+  n = len(agents)
+  if len(envs) != n or len(episodes) != n:
+    raise ValueError(f'need one env and one episode count per agent: {n} agents, '
+                     f'{len(envs)} envs, {len(episodes)} episode counts')
+  policy = ppo.BatchedPolicy(agents)
+  rows = [[] for _ in range(n)]
+  timesteps, totals, steps = [None] * n, [0.0] * n, [0] * n
+
+  def start(i):
+    """Resets env i for its next episode (recording any episode that is over at once)."""
+    while len(rows[i]) < episodes[i]:
+      timesteps[i], totals[i], steps[i] = envs[i].reset(), 0.0, 0
+      if not timesteps[i].last():
+        return
+      finish(i)
+    timesteps[i] = None
+
+  def finish(i):
+    rows[i].append({'episode': len(rows[i]) + 1, 'return': totals[i],
+                    'rotation_rad': _rotation(totals[i], rotation_scale)})
+    if on_episode is not None:
+      on_episode(i, steps[i])
+
+  for i in range(n):
+    start(i)
+  while any(ts is not None for ts in timesteps):
+    actions = policy.act([None if ts is None else ts.observation for ts in timesteps])
+    for i, action in enumerate(actions):
+      if action is None:
+        continue
+      timestep = envs[i].step(action)
+      totals[i] += float(timestep.reward or 0.0)
+      steps[i] += 1
+      timesteps[i] = timestep
+      if timestep.last():
+        finish(i)
+        start(i)
+  return rows
+
+
 def _rotation(ret, scale) -> float:
   return float(ret) * scale if scale is not None else float('nan')
 
@@ -209,38 +271,98 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
         emit(('failure', spec.run_id, traceback.format_exc()))
   for runs, train_time in trained:
     group = [spec.run_id for (spec, _), _, _ in runs]
+    evaluated, eval_time = evaluate_group(
+        [(spec, env, agent) for (spec, env), agent, _ in runs if spec.run_id in needed],
+        emit)
     for (spec, env), agent, history in runs:
       if spec.run_id not in needed:
         emit(('composition', spec.run_id))
         continue
+      if faults.get(spec.run_id) == 'stall':
+        faults_lib.stall()
       try:
+        if isinstance(evaluated[spec.run_id], str):
+          emit(('failure', spec.run_id, evaluated[spec.run_id]))
+          continue
         emit(('result', finish_run(spec, env, agent, history, train_time, group, cfg,
-                                   emit)))
+                                   evaluated[spec.run_id], eval_time)))
       except Exception:  # pylint: disable=broad-except
         emit(('failure', spec.run_id, traceback.format_exc()))
 
 
+def evaluate_group(runs, emit: Emit):
+  """Evaluates a trained group's runs together (`evaluate_batched`).
+
+  Each run gets a fresh env seeded with its eval seed. If the batched evaluation
+  raises, each run is evaluated alone, so a failure fails only its own run.
+
+  Args:
+    runs: (spec, training env, agent) of the runs to evaluate.
+    emit: receives a ('progress', {run_id: steps}, None) event after every episode.
+
+  Returns:
+    ({run_id: eval rows, or the traceback of the failure}, eval wall time in s, the
+    same for every run of the group).
+  """
+  start = time.time()
+  out, ready = {}, []
+  for spec, env, agent in runs:
+    if not spec.eval_episodes:
+      out[spec.run_id] = []
+      continue
+    try:
+      eval_env = make_env(spec.domain, spec.task, dict(spec.task_kwargs), spec.sensing,
+                          spec.eval_seed)
+    except Exception:  # pylint: disable=broad-except
+      out[spec.run_id] = traceback.format_exc()
+      continue
+    ready.append((spec, eval_env, agent, _scale(spec, env)))
+
+  def progress(spec):
+    return lambda steps: emit(('progress', {spec.run_id: steps}, None))
+
+  if ready:
+    scales = {scale for _, _, _, scale in ready}
+    try:
+      if len(scales) != 1:
+        raise ValueError('the runs of a group have different control timesteps')
+      rows = evaluate_batched([a for _, _, a, _ in ready], [e for _, e, _, _ in ready],
+                              [s.eval_episodes for s, _, _, _ in ready], scales.pop(),
+                              lambda i, steps: progress(ready[i][0])(steps))
+      out.update({spec.run_id: r for (spec, _, _, _), r in zip(ready, rows)})
+    except Exception:  # pylint: disable=broad-except
+      for spec, _, agent, scale in ready:  # isolate the failure: fresh envs, one at a time
+        try:
+          eval_env = make_env(spec.domain, spec.task, dict(spec.task_kwargs), spec.sensing,
+                              spec.eval_seed)
+          out[spec.run_id] = evaluate(agent, eval_env, spec.eval_episodes, scale,
+                                      progress(spec))
+          eval_env.close()
+        except Exception:  # pylint: disable=broad-except
+          out[spec.run_id] = traceback.format_exc()
+    for _, eval_env, _, _ in ready:
+      eval_env.close()
+  return out, time.time() - start
+
+
+def _scale(spec: RunSpec, env) -> Optional[float]:
+  """The rotation scale of a run: the control timestep for the hand tasks, else None."""
+  return float(env.control_timestep()) if spec.domain == HAND_DOMAIN else None
+
+
 def finish_run(spec: RunSpec, env, agent, history, train_time: float,
-               group: List[str], cfg, emit: Emit) -> Dict[str, Any]:
-  """Evaluates a trained run and serialises its files.
+               group: List[str], cfg, eval_rows: List[Dict[str, float]],
+               eval_time: float) -> Dict[str, Any]:
+  """Serialises a trained and evaluated run's files.
 
   Returns:
     dict(run_id, files (name -> bytes or str), summary).
   """
-  scale = float(env.control_timestep()) if spec.domain == HAND_DOMAIN else None
+  scale = _scale(spec, env)
   episodes = [{'episode': int(r['episode']), 'steps': int(r['steps']),
                'return': float(r['return']), 'rotation_rad': _rotation(r['return'], scale),
                'wall_time_s': float(r['wall_time_s'])} for r in history]
   policy = agent.to_bytes()  # the policy as training left it
-  start = time.time()
-  eval_rows = []
-  if spec.eval_episodes:
-    eval_env = make_env(spec.domain, spec.task, dict(spec.task_kwargs), spec.sensing,
-                        spec.eval_seed)
-    eval_rows = evaluate(agent, eval_env, spec.eval_episodes, scale,
-                         lambda n: emit(('progress', {spec.run_id: n}, None)))
-    eval_env.close()
-  eval_time = time.time() - start
   returns = [r['return'] for r in episodes]
   eval_returns = [r['return'] for r in eval_rows]
   mean = lambda xs: sum(xs) / len(xs) if xs else float('nan')  # pylint: disable=unnecessary-lambda-assignment

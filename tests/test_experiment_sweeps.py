@@ -235,11 +235,13 @@ def test_resume_after_interrupt_equals_uninterrupted(smoke, tmp_path):
   smoke_out, _ = smoke
   out = str(tmp_path / 'resume')
   args = [*COMMON, '--sensing=none', '--num_runs=2', '--workers=1', f'--results_dir={out}']
-  proc = subprocess.Popen([sys.executable, SCRIPT, *args], cwd=str(tmp_path), env=_env(),
+  # The group [0, 1] trains and is evaluated together; the stall fault holds run 1's
+  # result back, so the interrupt comes between the two runs' writes.
+  proc = subprocess.Popen([sys.executable, SCRIPT, *args], cwd=str(tmp_path),
+                          env=_env('roll/none/1:stall'),
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
   deadline = time.time() + 240
   try:
-    # The group [0, 1] trains together; run 0 is written before run 1 is evaluated.
     while not finished(out, 'roll/none/0'):
       assert proc.poll() is None, proc.communicate()
       assert time.time() < deadline, 'no run finished in time'

@@ -1,22 +1,30 @@
 """Fast in-process tests of the experiment package: seeds, plan, layout, manifest, CPU.
 
-Nothing here trains. Tests that touch the committed reference results work on a copy of
+Nothing here trains but the tiny point-mass agents of the evaluation test. Tests that touch the committed reference results work on a copy of
 results/reference/task1 in a temporary directory; the committed files are never opened
 for writing.
 """
 
+import dataclasses
 import hashlib
 import json
+import math
 import os
 import shutil
 
+import dm_env
+from dm_env import specs
+import numpy as np
 import pytest
+import torch
 
+from agents import ppo
 from experiment import config as config_lib
 from experiment import driver
 from experiment import layout
 from experiment import manifest
 from experiment import provenance
+from experiment import worker
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REFERENCE = os.path.join(REPO, 'results', 'reference', 'task1')
@@ -401,3 +409,78 @@ def test_imports_between_our_packages_run_one_way():
     assert imported <= ALLOWED_IMPORTS[package], (package, imported)
   assert found.get('experiment') == {'hand_suite', 'agents'}
   assert not os.path.exists(os.path.join(REPO, 'agents', 'sweep.py'))
+
+
+# ---------------------------------------------------------------------------------------
+# Batched evaluation.
+
+
+class Reach(dm_env.Environment):
+  """1-D point mass: x += 0.1 u; reward -x^2; each episode lasts a length drawn at
+  reset (5 to 29 steps; odd lengths end with discount 0, even ones by a time limit).
+  Logs every call it gets: ('reset',) and ('step', action)."""
+
+  def __init__(self, seed):
+    self._rng, self._x, self._t, self.log = np.random.RandomState(seed), 0.0, 0, []
+
+  def _obs(self):
+    return {'x': np.array([self._x]), 't': np.array([self._t / 30.0])}
+
+  def reset(self):
+    self.log.append(('reset',))
+    self._x, self._t = self._rng.uniform(-1.0, 1.0), 0
+    self._length = self._rng.randint(5, 30)
+    return dm_env.restart(self._obs())
+
+  def step(self, action):
+    self.log.append(('step', np.array(action, dtype=np.float64)))
+    self._x = float(np.clip(self._x + 0.1 * float(action[0]), -2.0, 2.0))
+    self._t += 1
+    reward = -self._x ** 2
+    if self._t < self._length:
+      return dm_env.transition(reward, self._obs())
+    if self._length % 2:
+      return dm_env.termination(reward, self._obs())
+    return dm_env.truncation(reward, self._obs())
+
+  def observation_spec(self):
+    return {'x': specs.Array((1,), np.float64), 't': specs.Array((1,), np.float64)}
+
+  def action_spec(self):
+    return specs.BoundedArray((1,), np.float64, -1.0, 1.0)
+
+
+@pytest.mark.filterwarnings('ignore:grad and param do not obey')
+def test_batched_evaluation_equals_each_run_evaluated_alone():
+  """Tolerance 1e-4, not bitwise: N-member kernels may round unlike N=1 on some CPUs."""
+  torch.set_num_threads(1)
+  cfg = dataclasses.replace(ppo.PPOConfig.preset('modern'), steps_per_batch=128,
+                            minibatch_size=32, epochs=2)
+  agents = ppo.train_batched([Reach(s) for s in range(3)], cfg, 256, [1, 2, 3])
+  episodes = [4, 2, 3]  # members also run different numbers of episodes
+  envs = [Reach(100 + i) for i in range(3)]
+  events = []
+  rows = worker.evaluate_batched(agents, envs, episodes, 0.01,
+                                 lambda i, n: events.append((i, n)))
+  lengths = []
+  for i, agent in enumerate(agents):
+    solo_env, solo_events = Reach(100 + i), []
+    solo = worker.evaluate(agent, solo_env, episodes[i], 0.01, solo_events.append)
+    assert [(r['episode']) for r in rows[i]] == list(range(1, episodes[i] + 1))
+    for b, s in zip(rows[i], solo, strict=True):
+      assert b['return'] == pytest.approx(s['return'], abs=1e-4)
+      assert b['rotation_rad'] == pytest.approx(s['rotation_rad'], abs=1e-4)
+    # The same calls on each env in the same order, the same actions to 1e-4.
+    assert [c[0] for c in envs[i].log] == [c[0] for c in solo_env.log]
+    for b, s in zip(envs[i].log, solo_env.log):
+      if b[0] == 'step':
+        np.testing.assert_allclose(b[1], s[1], rtol=0, atol=1e-4)
+    assert [n for j, n in events if j == i] == solo_events
+    lengths += solo_events
+  assert len(set(lengths)) > 3  # episodes did end at different steps
+  # A group of one is the solo evaluation exactly.
+  one = worker.evaluate_batched(agents[1:2], [Reach(7)], [3], None)[0]
+  alone = worker.evaluate(agents[1], Reach(7), 3, None)
+  assert [(r['episode'], r['return']) for r in one] == [
+      (r['episode'], r['return']) for r in alone]
+  assert all(math.isnan(r['rotation_rad']) for r in one)

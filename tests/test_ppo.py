@@ -690,3 +690,48 @@ def test_nan_parameters_injected_from_callback_name_the_update(monkeypatch):
 
   with pytest.raises(FloatingPointError, match='update 4'):
     ppo.train(PointMass(), _small_cfg(), 128 * 6, 0, on_update=on_update)
+
+
+# ------------------------------------------------------------------ batched acting
+
+
+@pytest.mark.parametrize('preset', ['paper', 'modern', 'modern+obs_norm'])
+def test_batched_policy_acts_as_each_agent_alone(preset):
+  """Tolerance, not bitwise: the N-member kernels may round unlike N=1 on some CPUs."""
+  agents = ppo.train_batched([PointMass(seed=s) for s in range(3)], _small_cfg(preset),
+                             256, [4, 5, 6])
+  policy = ppo.BatchedPolicy(agents)
+  for k in range(4):
+    obs = [PointMass(seed=10 * k + i).reset().observation for i in range(3)]
+    batched = policy.act(obs)
+    solo = [a.act(o, deterministic=True) for a, o in zip(agents, obs)]
+    for b, s in zip(batched, solo):
+      assert b.shape == s.shape == (1,) and b.dtype == s.dtype == np.float64
+      np.testing.assert_allclose(b, s, rtol=0, atol=1e-4)
+    # Members do not mix: the same call with a member left out (None) gives the
+    # others' actions unchanged (same N, same kernels).
+    partial = policy.act([obs[0], None, obs[2]])
+    assert partial[1] is None
+    np.testing.assert_array_equal(partial[0], batched[0])
+    np.testing.assert_array_equal(partial[2], batched[2])
+    np.testing.assert_array_equal(ppo.act_batched(agents, obs), batched)
+  assert abs(float(batched[0][0]) - float(batched[1][0])) > 1e-6  # own parameters each
+  # A group of one is Agent.act exactly.
+  one = ppo.BatchedPolicy(agents[1:2])
+  for k in range(4):
+    o = PointMass(seed=k).reset().observation
+    np.testing.assert_array_equal(one.act([o])[0], agents[1].act(o, deterministic=True))
+
+
+def test_batched_policy_refuses_mixed_agents():
+  a = ppo.train(PointMass(), _small_cfg(), 128, 0)
+  b = ppo.train(PointMass(extra_obs=True), _small_cfg(), 128, 0)
+  c = ppo.train(PointMass(), _small_cfg('modern'), 128, 0)
+  with pytest.raises(ValueError, match='at least one'):
+    ppo.BatchedPolicy([])
+  with pytest.raises(ValueError, match='spec differs'):
+    ppo.BatchedPolicy([a, b])
+  with pytest.raises(ValueError, match='another config'):
+    ppo.BatchedPolicy([a, c])
+  with pytest.raises(ValueError, match='need 1 observations'):
+    ppo.BatchedPolicy([a]).act([])
