@@ -229,6 +229,22 @@ def _get(obs, key: KeyPath):
   return obs
 
 
+_TOP_LEVEL = {}  # key tuple -> whether every key is a top-level str key (a few entries)
+
+
+def _all_top_level(keys) -> bool:
+  """Whether every key path is a str (a flat dict); memoised per key tuple."""
+  try:
+    return _TOP_LEVEL[keys]
+  except KeyError:
+    flat = all(isinstance(k, str) for k in keys)
+    if len(_TOP_LEVEL) < 256:
+      _TOP_LEVEL[keys] = flat
+    return flat
+  except TypeError:  # an unhashable sequence of keys (a list)
+    return all(isinstance(k, str) for k in keys)
+
+
 def flatten_observation(obs, keys: Sequence[KeyPath], out: Optional[np.ndarray] = None
                         ) -> np.ndarray:
   """Flattens an observation dict into one float32 vector in the order of ``keys``.
@@ -245,7 +261,10 @@ def flatten_observation(obs, keys: Sequence[KeyPath], out: Optional[np.ndarray] 
     KeyError: a key is missing from ``obs``.
     ValueError: ``out`` has the wrong size.
   """
-  arrays = [np.asarray(obs if k == () else _get(obs, k)) for k in keys]
+  if _all_top_level(keys):  # a flat dict: concatenate converts each entry itself
+    arrays = [obs[k] for k in keys]
+  else:
+    arrays = [np.asarray(obs if k == () else _get(obs, k)) for k in keys]
   if out is None:
     return np.concatenate(arrays, axis=None, dtype=np.float32)
   return np.concatenate(arrays, axis=None, out=out, casting='same_kind')
@@ -440,6 +459,11 @@ def _value(x: torch.Tensor, vf_layers) -> torch.Tensor:
 
 
 
+# The ufunc behind np.clip for float arrays with both bounds (numpy's _methods._clip
+# calls exactly this), without np.clip's two Python wrappers (~15 us a call here).
+_clip = (np._core.umath if hasattr(np, '_core') else np.core.umath).clip  # pylint: disable=protected-access
+
+
 def _to_env_action(u: np.ndarray, cfg: PPOConfig, low: np.ndarray,
                    high: np.ndarray) -> np.ndarray:
   """The env action for Gaussian samples ``u`` (..., A).
@@ -448,8 +472,8 @@ def _to_env_action(u: np.ndarray, cfg: PPOConfig, low: np.ndarray,
   ``u`` clipped to [-1, 1] and mapped onto [low, high].
   """
   if cfg.action_map == 'clip':
-    return np.clip(u, low, high)
-  return low + (np.clip(u, -1.0, 1.0) + 1.0) * (0.5 * (high - low))
+    return _clip(u, low, high)
+  return low + (_clip(u, -1.0, 1.0) + 1.0) * (0.5 * (high - low))
 
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -669,8 +693,8 @@ class _Envs:
       self.normalizer.update(self.obs)  # VecNormalize.reset updates with the first obs
     self.inputs = self.network_input(self.obs)  # network input of the current observations
     self.carried_action = None  # PPO1: first action of the next batch, drawn before the update
-    self.ep_return = np.zeros(n)
-    self.ep_len = np.zeros(n, np.int64)
+    self.ep_return = [0.0] * n  # Python floats: float64 sums, without numpy scalars
+    self.ep_len = [0] * n
     self.ep_count = [0] * n
 
   def network_input(self, raw: np.ndarray) -> np.ndarray:
@@ -698,6 +722,8 @@ def _rollout(envs: _Envs, net: _Net, gens, t_len: int, steps_done: int, start: f
       mean = net.policy_mean(torch.from_numpy(inputs).unsqueeze(1)).squeeze(1).numpy()
     return mean + act_std * z
 
+  members, keys, act_shape = list(enumerate(envs.envs)), envs.keys, envs.act_shape
+  ep_return, ep_len, cfg = envs.ep_return, envs.ep_len, envs.cfg
   for t in range(t_len):
     b.observations[t], b.inputs[t] = envs.obs, envs.inputs
     if t == 0 and envs.carried_action is not None:
@@ -705,30 +731,34 @@ def _rollout(envs: _Envs, net: _Net, gens, t_len: int, steps_done: int, start: f
     else:
       a, b.noise[t] = sample(b.inputs[t], noise[t]), noise[t]
     b.actions[t] = a
-    env_a = _to_env_action(a.astype(np.float64), envs.cfg, envs.low, envs.high)
-    for i, env in enumerate(envs.envs):
-      ts = env.step(env_a[i].reshape(envs.act_shape))
-      b.rewards[t, i] = ts.reward
-      envs.ep_return[i] += ts.reward
-      envs.ep_len[i] += 1
-      flatten_observation(ts.observation, envs.keys, out=following[i])
+    env_a = _to_env_action(a.astype(np.float64), cfg, envs.low, envs.high)
+    rewards, resets = b.rewards[t], []
+    for i, env in members:
+      ts = env.step(env_a[i].reshape(act_shape))
+      rewards[i] = ts.reward
+      ep_return[i] += float(ts.reward)  # a float64 sum, as numpy's
+      ep_len[i] += 1
+      flatten_observation(ts.observation, keys, out=following[i])
       if ts.last():
         b.ends[t, i] = True
         b.terminals[t, i] = ts.discount == 0.0
         envs.ep_count[i] += 1
         if on_episode is not None:
           on_episode(i, dict(episode=envs.ep_count[i], steps=steps_done + t + 1,
-                             **{'return': float(envs.ep_return[i])},
-                             length=int(envs.ep_len[i]),
+                             **{'return': ep_return[i]}, length=ep_len[i],
                              wall_time_s=time.perf_counter() - start))
-        envs.ep_return[i], envs.ep_len[i] = 0.0, 0
-        flatten_observation(env.reset().observation, envs.keys, out=envs.obs[i])
-      else:
-        envs.obs[i] = following[i]
+        ep_return[i], ep_len[i] = 0.0, 0
+        resets.append((i, env.reset().observation))
+    np.copyto(envs.obs, following)
+    for i, observation in resets:  # the obs returned: the reset's at an episode end
+      flatten_observation(observation, keys, out=envs.obs[i])
     if envs.normalizer is not None:
       envs.normalizer.update(envs.obs)  # as VecNormalize: the obs returned (reset at an end)
-    envs.inputs = envs.network_input(envs.obs)
-    b.next_inputs[t] = envs.network_input(following)
+      envs.inputs = envs.normalizer.normalize(envs.obs)
+      b.next_inputs[t] = envs.normalizer.normalize(following)
+    else:
+      envs.inputs = envs.obs.copy()
+      np.copyto(b.next_inputs[t], following)
   envs.carried_action = ((sample(envs.inputs, noise[t_len]), noise[t_len])
                          if envs.cfg.stale_first_action else None)
   return b

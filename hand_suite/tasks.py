@@ -292,7 +292,7 @@ class Roll(composer.Task):
 
   def before_step(self, physics, action, random_state):
     del physics, random_state
-    self._ctrl[:] = _check_action(action, len(self._ctrl))
+    _check_action(action, len(self._ctrl), out=self._ctrl)
     self._prev_angle = float(self._qpos[self._hinge_qpos])
 
   def after_step(self, physics, random_state):
@@ -412,14 +412,27 @@ def _number(value):
           and not isinstance(value, bool) and bool(np.isfinite(value)))
 
 
-def _check_action(action, size):
-  """Validates an action; returns it as float64, clipped to [0, 1]."""
+# The ufuncs behind ndarray.sum and ndarray.clip (numpy's `_methods` calls exactly
+# these for a float array), called directly: the per-step check costs a few µs less.
+_SUM = np.add.reduce
+_CLIP = (np._core.umath if hasattr(np, '_core') else np.core.umath).clip  # pylint: disable=protected-access
+
+
+def _check_action(action, size, out=None):
+  """Validates an action; returns it as float64, clipped to [0, 1].
+
+  Args:
+    action: the agent's action (array-like).
+    size: the number of muscles.
+    out: optional float64 array of shape (size,) to write the clipped action
+      into (written only if the action is valid).
+  """
   action = np.asarray(action, dtype=np.float64)
   if action.shape != (size,):
     raise ValueError(f'action must have shape ({size},) (one activation per '
                      f'muscle), got shape {action.shape}')
   # The sum is finite when every entry is (short of |sum| > 1.8e308); only then
-  # is the per-entry check needed. ndarray.clip is np.clip without its wrapper.
-  if not math.isfinite(action.sum()) and not np.isfinite(action).all():
+  # is the per-entry check needed.
+  if not math.isfinite(_SUM(action)) and not np.isfinite(action).all():
     raise ValueError(f'action contains NaN or inf: {action}')
-  return action.clip(0.0, 1.0)
+  return _CLIP(action, 0.0, 1.0, out=out)
