@@ -293,8 +293,11 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
 def evaluate_group(runs, emit: Emit):
   """Evaluates a trained group's runs together (`evaluate_batched`).
 
-  Each run gets a fresh env seeded with its eval seed. If the batched evaluation
-  raises, each run is evaluated alone, so a failure fails only its own run.
+  Each run's eval env is its training env re-seeded with the eval seed
+  (`HandEnvironment.reseed`: the episodes of a fresh build with that seed, tested
+  bit for bit, without the build's ~0.5 s), or a fresh env where that cannot be
+  done (suite domains, test faults). If the batched evaluation raises, each run is
+  evaluated alone on a fresh env, so a failure fails only its own run.
 
   Args:
     runs: (spec, training env, agent) of the runs to evaluate.
@@ -311,27 +314,30 @@ def evaluate_group(runs, emit: Emit):
       out[spec.run_id] = []
       continue
     try:
-      eval_env = make_env(spec.domain, spec.task, dict(spec.task_kwargs), spec.sensing,
-                          spec.eval_seed)
+      eval_env = _reseeded(env, spec.eval_seed)
+      fresh = eval_env is None
+      if fresh:
+        eval_env = make_env(spec.domain, spec.task, dict(spec.task_kwargs), spec.sensing,
+                            spec.eval_seed)
     except Exception:  # pylint: disable=broad-except
       out[spec.run_id] = traceback.format_exc()
       continue
-    ready.append((spec, eval_env, agent, _scale(spec, env)))
+    ready.append((spec, eval_env, agent, _scale(spec, env), fresh))
 
   def progress(spec):
     return lambda steps: emit(('progress', {spec.run_id: steps}, None))
 
   if ready:
-    scales = {scale for _, _, _, scale in ready}
+    scales = {scale for _, _, _, scale, _ in ready}
     try:
       if len(scales) != 1:
         raise ValueError('the runs of a group have different control timesteps')
-      rows = evaluate_batched([a for _, _, a, _ in ready], [e for _, e, _, _ in ready],
-                              [s.eval_episodes for s, _, _, _ in ready], scales.pop(),
+      rows = evaluate_batched([r[2] for r in ready], [r[1] for r in ready],
+                              [r[0].eval_episodes for r in ready], scales.pop(),
                               lambda i, steps: progress(ready[i][0])(steps))
-      out.update({spec.run_id: r for (spec, _, _, _), r in zip(ready, rows)})
+      out.update({r[0].run_id: rows_i for r, rows_i in zip(ready, rows)})
     except Exception:  # pylint: disable=broad-except
-      for spec, _, agent, scale in ready:  # isolate the failure: fresh envs, one at a time
+      for spec, _, agent, scale, _ in ready:  # isolate the failure: fresh envs, one at a time
         try:
           eval_env = make_env(spec.domain, spec.task, dict(spec.task_kwargs), spec.sensing,
                               spec.eval_seed)
@@ -340,9 +346,22 @@ def evaluate_group(runs, emit: Emit):
           eval_env.close()
         except Exception:  # pylint: disable=broad-except
           out[spec.run_id] = traceback.format_exc()
-    for _, eval_env, _, _ in ready:
-      eval_env.close()
+    for _, eval_env, _, _, fresh in ready:
+      if fresh:  # a reused training env stays open, as the others
+        eval_env.close()
   return out, time.time() - start
+
+
+def _reseeded(env, seed: int):
+  """`env` re-seeded as a fresh build with `seed` (`HandEnvironment.reseed`), or None."""
+  reseed = getattr(env, 'reseed', None)
+  if reseed is None or isinstance(env, faults_lib.FaultyEnv):
+    return None
+  try:
+    reseed(seed)
+  except ValueError:
+    return None
+  return env
 
 
 def _scale(spec: RunSpec, env) -> Optional[float]:

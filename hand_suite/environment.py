@@ -120,6 +120,7 @@ class HandEnvironment(composer.Environment):
     rng_before = _rng_fingerprint(arguments['random_state'])
     super().__init__(**arguments)
     self._fast_step = fast_step
+    self._recompiled = False
     self._plan = None
     self._fallback_reason = 'not reset yet'
     if fast_step:
@@ -145,6 +146,55 @@ class HandEnvironment(composer.Environment):
     """Why the current episode runs Composer's own loop ('' if it does not)."""
     return '' if self._plan is not None else self._fallback_reason
 
+  def reseed(self, seed):
+    """Makes the coming episodes those of a freshly built env with `seed`.
+
+    A freshly built env (the same task arguments, `random_state=seed`) and this
+    one after `reseed(seed)` give bit-identical episodes from their next reset
+    (tested for every sensing level and sensor model), without the build's
+    compile. This needs: the task has `forget_episodes` (it knows what carries
+    over between episodes) and no `initialize_episode_mjcf` hooks, the env
+    compiles only at construction (not `recompile_mjcf_every_episode`; its
+    first reset, if any, reused the construction's compile), and that compile
+    drew no random numbers. Extra hooks added to this env are kept.
+
+    Args:
+      seed: an int, as `random_state` of a fresh build.
+
+    Raises:
+      ValueError: the conditions above do not hold (the message says which);
+        nothing is changed then.
+    """
+    why = self._why_not_reseedable(seed)
+    if why:
+      raise ValueError(f'cannot reseed this environment: {why}; build a new one')
+    self._random_state.seed(seed)  # the state of np.random.RandomState(seed)
+    self._task.forget_episodes()
+    self._reset_next_step = True
+    self._plan = None
+    self._fallback_reason = 'not reset yet'
+
+  def _why_not_reseedable(self, seed):
+    """'' if `reseed(seed)` can reproduce a fresh build, else why not."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+      return f'the seed must be an int, got {type(seed).__name__}'
+    if not self._fast_step:
+      return 'fast_step=False'
+    if not callable(getattr(self._task, 'forget_episodes', None)):
+      return f'the task {type(self._task).__name__} has no forget_episodes()'
+    if self._recompile_mjcf_every_episode:
+      return 'recompile_mjcf_every_episode=True'
+    if self._compile_drew_random:
+      return 'its compile drew random numbers'
+    hooks = self._hooks._initialize_episode_mjcf  # pylint: disable=protected-access
+    if (hooks.entity_hooks or hooks.extra_hooks
+        or (type(self._task).initialize_episode_mjcf
+            is not composer.Task.initialize_episode_mjcf)):
+      return 'initialize_episode_mjcf hooks'
+    if self._recompiled:
+      return 'it recompiled after construction'
+    return ''
+
   def add_extra_hook(self, hook_name, hook_callable):
     super().add_extra_hook(hook_name, hook_callable)
     if hook_name in ('before_substep', 'after_substep'):
@@ -154,6 +204,8 @@ class HandEnvironment(composer.Environment):
   def reset(self):
     if self._fast_step and self._second_compile_is_redundant():
       self._mjcf_never_compiled = False
+    elif self._mjcf_never_compiled or self._recompile_mjcf_every_episode:
+      self._recompiled = True  # Composer's reset compiles again
     self._plan = None
     timestep = super().reset()
     if self._fast_step:

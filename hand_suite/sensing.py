@@ -184,6 +184,16 @@ class TactileChannel:
     self._sensor_index = (adr[:, None] + np.arange(self._dim)).reshape(-1)
     self._reference = reference
 
+  def forget(self):
+    """Forgets every episode so far: the next `start_episode` is a fresh build's first.
+
+    What carries over between episodes is the null levels' source (the last
+    episode's recorded readings) and the step count that selects it.
+    """
+    self._t = 0
+    self._source = None
+    self._recorded[:] = 0.0
+
   def read(self, physics):
     """The real readings now, shape (fingers, dim)."""
     return physics.data.sensordata[self._sensor_index].reshape(self._shape)

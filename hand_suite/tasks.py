@@ -290,6 +290,15 @@ class Roll(composer.Task):
     if self._tactile.active:
       self._tactile.start_episode(random_state)
 
+  def forget_episodes(self):
+    """Forgets what carries over from episode to episode (see `HandEnvironment.reseed`).
+
+    `initialize_episode` sets everything else; the tactile channel's null
+    source is the one thing a later episode reads from an earlier one.
+    """
+    self._steps = 0
+    self._tactile.forget()
+
   def before_step(self, physics, action, random_state):
     del physics, random_state
     _check_action(action, len(self._ctrl), out=self._ctrl)

@@ -324,3 +324,74 @@ def test_missing_private_state_fails_loudly(monkeypatch):
   monkeypatch.delattr(composer.Environment, '_substep')
   with pytest.raises(RuntimeError, match='_substep.*1\\.0\\.52'):
     hand_suite.load('hand', 'roll')
+
+
+def _bitwise(steps):
+  """Each TimeStep as bytes: step type, reward, discount, every observation array."""
+  out = []
+  for ts in steps:
+    obs = tuple((k, v.dtype.str, v.shape, v.tobytes()) for k, v in ts.observation.items())
+    out.append((ts.step_type, np.float64(ts.reward if ts.reward is not None else np.nan
+                                         ).tobytes(), ts.discount, obs))
+  return out
+
+
+RESEED_CASES = [(level, {}) for level in LEVELS] + [
+    ('force', {'sensor_noise': 0.1, 'sensor_dropout': 0.2}),
+    ('touch', {'sensor_delay': 1}),
+    ('force_null', {'sensor_noise_rel': 0.1}),
+]
+
+
+@pytest.mark.parametrize('sensing,kwargs', RESEED_CASES,
+                         ids=[f'{s}-{"-".join(k) or "ideal"}' for s, k in RESEED_CASES])
+def test_reseeded_env_gives_the_episodes_of_a_fresh_build(sensing, kwargs):
+  """A used env after reseed(s) == a freshly built env with random=s, bit for bit."""
+  def load(seed):
+    return hand_suite.load('hand', 'roll', task_kwargs={
+        'sensing': sensing, 'random': seed, 'time_limit': 0.3, **kwargs})
+  actions = _actions(3, 75)  # 2.5 episodes of 30 steps
+  used = load(1)
+  _run(used, _actions(1, 70))  # two whole episodes and part of a third
+  used.reseed(7)
+  reused = _run(used, actions)
+  fresh_env = load(7)
+  fresh = _run(fresh_env, actions)
+  assert used.fast_step_active and fresh_env.fast_step_active
+  assert _bitwise(reused) == _bitwise(fresh)
+  for field in ('qpos', 'qvel', 'act', 'ctrl', 'qacc_warmstart', 'sensordata'):
+    assert (getattr(used.physics.data, field).tobytes()
+            == getattr(fresh_env.physics.data, field).tobytes()), field
+  # Re-seeding alone would not do for the null levels: their source carries over.
+  if sensing.endswith('_null'):
+    seeded_only = load(1)
+    _run(seeded_only, _actions(1, 70))
+    seeded_only.random_state.seed(7)
+    seeded_only._reset_next_step = True  # pylint: disable=protected-access
+    assert _bitwise(_run(seeded_only, actions)) != _bitwise(fresh)
+
+
+class _PlainTask(tasks.Roll):
+  """A task that does not say what carries over between its episodes."""
+  forget_episodes = None
+
+
+def test_reseed_refuses_what_it_cannot_reproduce():
+  env = hand_suite.load('hand', 'roll', task_kwargs={'random': 0})
+  with pytest.raises(ValueError, match='must be an int'):
+    env.reseed(np.random.RandomState(0))
+  slow = hand_suite.load('hand', 'roll', task_kwargs={'random': 0},
+                         environment_kwargs={'fast_step': False})
+  with pytest.raises(ValueError, match='fast_step=False'):
+    slow.reseed(1)
+  every = hand_suite.load('hand', 'roll', task_kwargs={'random': 0},
+                          environment_kwargs={'recompile_mjcf_every_episode': True})
+  with pytest.raises(ValueError, match='recompile_mjcf_every_episode'):
+    every.reseed(1)
+  plain = environment.HandEnvironment(_PlainTask(), random_state=0, **BASE)
+  with pytest.raises(ValueError, match='no forget_episodes'):
+    plain.reseed(1)
+  state = env.random_state.get_state()
+  with pytest.raises(ValueError):
+    env.reseed(1.5)
+  np.testing.assert_array_equal(env.random_state.get_state()[1], state[1])  # unchanged
