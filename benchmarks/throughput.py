@@ -24,6 +24,14 @@ One run measures, on `roll` with sensing `force`, one torch thread:
   the paper's full study (3.3e8 samples) projected from the end-to-end rate,
   beside the physics-only bound on this machine's cores.
 
+Clocks: every figure is given in CPU time and in wall time. CPU time is this
+thread's (`time.thread_time`, env rows), this process's (`time.process_time`,
+learner rows) or the child processes' (user + system from `getrusage`,
+end-to-end rows); it leaves out what other processes and the hypervisor take
+from ours on a shared machine, so on a loaded machine it is the figure to
+compare. The ratio and target columns use CPU time; the note gives the wall-time
+figures beside them. The physics ceiling is raw physics in CPU time.
+
 Ratios are taken within the run (the machine may be shared; absolute times
 drift). Each figure says what it measures. `--quick` is a smoke test (< 2 min)
 whose figures are too short to quote.
@@ -162,9 +170,10 @@ def env_rows(repeats, chunks, before=None):
 
   Every 50-step chunk starts all of them from the state the new `env.step`
   reached (copied into their MjData) and feeds them the same actions. Times
-  are this thread's CPU time (`time.thread_time`): all are single-threaded,
-  and CPU time leaves out the time other processes or the hypervisor take
-  from this one on a shared machine.
+  are this thread's CPU time (`time.thread_time`; `*_us`): all are
+  single-threaded, and CPU time leaves out the time other processes or the
+  hypervisor take from this one on a shared machine; wall time beside it
+  (`*_wall_us`).
 
   Args:
     repeats: episodes per state.
@@ -173,7 +182,7 @@ def env_rows(repeats, chunks, before=None):
   """
   import mujoco  # pylint: disable=g-import-not-at-top
   from hand_suite import environment  # pylint: disable=g-import-not-at-top
-  clock = time.thread_time
+  clock, wall = time.thread_time, time.perf_counter
   fast = _env(environment.HandEnvironment)
   others = {'composer': _env(environment.HandEnvironment, fast_step=False)}
   if before is not None:
@@ -184,6 +193,7 @@ def env_rows(repeats, chunks, before=None):
   out = {}
   for state in STATES:
     times = {name: [] for name in ('raw', 'env', *others)}
+    walls = {name: [] for name in times}
     reset_t, contacts = [], []
     for _ in range(repeats):
       t = clock()
@@ -198,30 +208,36 @@ def env_rows(repeats, chunks, before=None):
         actions = (np.tile(GRASP, (CHUNK, 1)) if state == 'closed'
                    else rng.uniform(0, 0.4, size=(CHUNK, 9)))
         mujoco.mj_copyData(scratch, model, data)
-        t = clock()
+        t, w = clock(), wall()
         for a in actions:
           scratch.ctrl[:] = a
           mujoco.mj_step(model, scratch, 5)
         times['raw'].append(clock() - t)
+        walls['raw'].append(wall() - w)
         for name, env in others.items():
           mujoco.mj_copyData(env.physics.data.ptr, model, data)
-          t = clock()
+          t, w = clock(), wall()
           for a in actions:
             env.step(a)
           times[name].append(clock() - t)
-        t = clock()
+          walls[name].append(wall() - w)
+        t, w = clock(), wall()
         for a in actions:
           fast.step(a)
         times['env'].append(clock() - t)
+        walls['env'].append(wall() - w)
         contacts.append(data.ncon)
     us = {name: np.array(x) / CHUNK * 1e6 for name, x in times.items()}
+    wall_us = {name: np.array(x) / CHUNK * 1e6 for name, x in walls.items()}
     row = {'reset_ms': float(np.median(reset_t)) * 1e3,
            'contacts': float(np.median(contacts)),
            'fast_step_active': fast.fast_step_active}
     for name, x in us.items():
       row[f'{name}_us'] = float(np.median(x))
+      row[f'{name}_wall_us'] = float(np.median(wall_us[name]))
       if name != 'raw':
         row[f'{name}_overhead_us'] = float(np.median(x - us['raw']))
+        row[f'{name}_wall_overhead_us'] = float(np.median(wall_us[name] - wall_us['raw']))
     out[state] = row
   return out
 
@@ -251,19 +267,26 @@ def profile_env_step(steps=2000):
 
 
 def learner_rows(steps, members):
-  """Samples/s of the PPO training loop alone: one seed and N seeds batched."""
+  """Samples/s of the PPO training loop alone: one seed and N seeds batched.
+
+  `*_sps` in wall time, `*_cpu_sps` in this process's CPU time
+  (`time.process_time`; one torch thread, so one core).
+  """
   from agents import ppo  # pylint: disable=g-import-not-at-top
   cfg = ppo.PPOConfig.paper()
   rounded = -(-steps // cfg.steps_per_batch) * cfg.steps_per_batch
   env = _load(True)
-  t = time.perf_counter()
+  t, c = time.perf_counter(), time.process_time()
   ppo.train(env, cfg, steps, 0)
-  solo = rounded / (time.perf_counter() - t)
+  solo, solo_cpu = (rounded / (time.perf_counter() - t),
+                    rounded / (time.process_time() - c))
   envs = [_load(True, seed) for seed in range(members)]
-  t = time.perf_counter()
+  t, c = time.perf_counter(), time.process_time()
   ppo.train_batched(envs, cfg, steps, list(range(members)))
-  batched = rounded * members / (time.perf_counter() - t)
-  return {'ppo_solo_sps': solo, 'ppo_batched_sps': batched, 'members': members}
+  batched, batched_cpu = (rounded * members / (time.perf_counter() - t),
+                          rounded * members / (time.process_time() - c))
+  return {'ppo_solo_sps': solo, 'ppo_batched_sps': batched, 'ppo_solo_cpu_sps': solo_cpu,
+          'ppo_batched_cpu_sps': batched_cpu, 'members': members}
 
 
 def _proc_stat():
@@ -276,7 +299,8 @@ def _proc_stat():
 
 
 def timed_process(cmd):
-  """Runs cmd; returns wall s, steal share and other processes' CPU share."""
+  """Runs cmd; returns wall s, its CPU s (user + system of the child processes),
+  steal share and other processes' CPU share."""
   tick = os.sysconf('SC_CLK_TCK')
   before, own_before = _proc_stat(), resource.getrusage(resource.RUSAGE_CHILDREN)
   t = time.perf_counter()
@@ -288,7 +312,8 @@ def timed_process(cmd):
   busy, steal, total = (a - b for a, b in zip(after, before))
   own = ((own_after.ru_utime + own_after.ru_stime)
          - (own_before.ru_utime + own_before.ru_stime)) * tick
-  return {'wall_s': wall, 'steal': steal / total if total else float('nan'),
+  return {'wall_s': wall, 'cpu_s': own / tick,
+          'steal': steal / total if total else float('nan'),
           'others': max(0.0, busy - own) / total if total else float('nan')}
 
 
@@ -303,8 +328,8 @@ def sweep_row(workers, runs, steps, eval_episodes):
     row = timed_process(cmd)
   finally:
     shutil.rmtree(out_dir, ignore_errors=True)
-  row.update(sps=runs * steps / row['wall_s'], runs=runs, steps=steps,
-             group_size=max(1, runs // workers))
+  row.update(sps=runs * steps / row['wall_s'], cpu_sps=runs * steps / row['cpu_s'],
+             runs=runs, steps=steps, group_size=max(1, runs // workers))
   return row
 
 
@@ -336,12 +361,15 @@ def sb3_row(runs, steps, eval_episodes):
   except ImportError as e:
     print(f'stable-baselines3 not measured ({e}); pip install -e ".[bench]"')
     return None
-  walls = []
+  walls, cpus = [], []
   for seed in range(runs):
-    walls.append(timed_process(
+    row = timed_process(
         [sys.executable, os.path.abspath(__file__), '--_sb3_child', f'--sb3_steps={steps}',
-         f'--eval_episodes={eval_episodes}', f'--seed={seed}'])['wall_s'])
-  return {'wall_s': sum(walls), 'sps': runs * steps / sum(walls)}
+         f'--eval_episodes={eval_episodes}', f'--seed={seed}'])
+    walls.append(row['wall_s'])
+    cpus.append(row['cpu_s'])
+  return {'wall_s': sum(walls), 'sps': runs * steps / sum(walls), 'cpu_s': sum(cpus),
+          'cpu_sps': runs * steps / sum(cpus)}
 
 
 # ---------------------------------------------------------------------------
@@ -358,8 +386,10 @@ def table(r):
   for state in STATES:
     e = r['env'][state]
     raw = e['raw_us']
+    wall_raw = e.get('raw_wall_us', float('nan'))
     _row(rows, f'[{state}] raw mj_step x5', f"{raw:.0f} µs", '1.00', '',
-         f"{1e6 / raw:,.0f} samples/s, {e['contacts']:.0f} contacts")
+         f"{1e6 / raw:,.0f} samples/s, {e['contacts']:.0f} contacts; "
+         f"wall {wall_raw:.0f} µs")
     labels = [('env', 'env.step' + (', after' if 'before_us' in e else ''))]
     if 'before_us' in e:
       labels.insert(0, ('before', f"env.step, before ({r['before_rev']})"))
@@ -368,9 +398,11 @@ def table(r):
       _row(rows, f'[{state}] {label}', f"{e[f'{name}_us']:.0f} µs",
            f"{raw / e[f'{name}_us']:.2f}", f"<= {TARGETS['env_overhead_us']:.0f} µs over raw",
            f'{over:+.1f} µs over raw'
-           + ('' if over <= TARGETS['env_overhead_us'] else ' (short)'))
+           + ('' if over <= TARGETS['env_overhead_us'] else ' (short)')
+           + _wall_note(e, name))
     _row(rows, f"[{state}] Composer's own loop", f"{e['composer_us']:.0f} µs",
-         f"{raw / e['composer_us']:.2f}", '', f"{e['composer_overhead_us']:+.1f} µs over raw")
+         f"{raw / e['composer_us']:.2f}", '',
+         f"{e['composer_overhead_us']:+.1f} µs over raw" + _wall_note(e, 'composer'))
     _row(rows, f'[{state}] env.reset', f"{e['reset_ms']:.1f} ms", '', '', 'per episode')
   for name, v in r.get('variants', {}).items():
     if not v['fast_step_active']:
@@ -384,30 +416,36 @@ def table(r):
          '', f'over raw physics; {how}')
   ceiling = 1e6 / r['env']['random']['raw_us']
   if 'ppo_solo_sps' in r:
-    _row(rows, 'ppo.train, 1 seed (loop alone)', f"{r['ppo_solo_sps']:,.0f}/s",
-         f"{r['ppo_solo_sps'] / ceiling:.2f}")
-    _row(rows, f"ppo.train_batched, {r['members']} seeds (loop alone)",
-         f"{r['ppo_batched_sps']:,.0f}/s", f"{r['ppo_batched_sps'] / ceiling:.2f}")
+    for key, label in (('solo', 'ppo.train, 1 seed (loop alone)'),
+                       ('batched', f"ppo.train_batched, {r['members']} seeds (loop alone)")):
+      cpu, wall = r.get(f'ppo_{key}_cpu_sps', float('nan')), r[f'ppo_{key}_sps']
+      _row(rows, label, f'{cpu:,.0f}/s', f'{cpu / ceiling:.2f}', '',
+           f'CPU time; wall {wall:,.0f}/s (ratio {wall / ceiling:.2f})')
   for workers in (1, 2):
     s = r.get(f'sweep_{workers}w')
     if not s:
       continue
-    note = f"steal {s['steal']:.0%}, other processes {s['others']:.0%} of the CPUs"
-    ratio = s['sps'] / workers / ceiling
+    cpu_sps = s.get('cpu_sps', float('nan'))  # samples per CPU second: per core
+    note = (f"CPU time; wall {s['sps']:,.0f}/s (ratio {s['sps'] / workers / ceiling:.2f} "
+            f"per core); steal {s['steal']:.0%}, other processes {s['others']:.0%} of the CPUs")
     target = f">= {TARGETS['sweep_ratio']} per core"
     if workers == 2:
       scaling = s['sps'] / r['sweep_1w']['sps']
-      note = f"{scaling:.2f}x 1 worker (target >= {TARGETS['scaling']}x); " + note
+      note = f"{scaling:.2f}x 1 worker in wall time (target >= {TARGETS['scaling']}x); " + note
       if s['steal'] > 0.05 or s['others'] > 0.10:
         note += '; this machine cannot show the 2-worker figure (not idle)'
     _row(rows, f"sweep end to end, {workers} worker{'s' * (workers > 1)}, "
          f"{s['runs']} runs x {s['steps']:,}",
-         f"{s['sps']:,.0f}/s", f'{ratio:.2f}', target, note)
+         f"{cpu_sps:,.0f}/s", f'{cpu_sps / ceiling:.2f}', target, note)
   if r.get('sb3'):
-    factor = r['sweep_1w']['sps'] / r['sb3']['sps']
-    _row(rows, 'stable-baselines3 PPO end to end', f"{r['sb3']['sps']:,.0f}/s",
-         f"{r['sb3']['sps'] / ceiling:.2f}", f">= {TARGETS['sb3_factor']:.0f}x slower",
-         f'ours (1 worker) {factor:.1f}x SB3')
+    sb3 = r['sb3']
+    factor = r['sweep_1w']['sps'] / sb3['sps']
+    cpu_factor = r['sweep_1w'].get('cpu_sps', float('nan')) / sb3.get('cpu_sps', float('nan'))
+    _row(rows, 'stable-baselines3 PPO end to end', f"{sb3.get('cpu_sps', float('nan')):,.0f}/s",
+         f"{sb3.get('cpu_sps', float('nan')) / ceiling:.2f}",
+         f">= {TARGETS['sb3_factor']:.0f}x slower",
+         f"CPU time: ours (1 worker) {cpu_factor:.1f}x SB3; wall {sb3['sps']:,.0f}/s, "
+         f"ours {factor:.1f}x SB3")
   if 'sweep_1w' in r:
     cores = r['cpu']['cores']
     best = r.get('sweep_2w', r['sweep_1w'])
@@ -418,6 +456,13 @@ def table(r):
     _row(rows, 'paper study, physics-only bound', f'{STUDY_SAMPLES / (ceiling * cores) / 3600:.1f} h',
          '', '', f'raw physics (random state) on {cores} cores')
   return rows
+
+
+def _wall_note(e, name):
+  if f'{name}_wall_us' not in e:
+    return ''
+  return (f"; wall {e[f'{name}_wall_us']:.0f} µs "
+          f"({e[f'{name}_wall_overhead_us']:+.1f} over raw)")
 
 
 def print_table(r):
@@ -431,8 +476,10 @@ def print_table(r):
   for measure, value, ratio, target, note in table(r):
     cells = (measure, value, ratio, target)
     print('| ' + ' | '.join(c.ljust(w) for c, w in zip(cells, widths)) + f' | {note} |')
-  print('ratio: to raw physics of the same state (env rows) or of the random state '
-        '(training rows, per core); env rows are medians over 50-step chunks.')
+  print('value, ratio and target in CPU time (thread, process or child processes); '
+        'the note gives wall time. ratio: to raw physics (CPU time) of the same state '
+        '(env rows) or of the random state (training rows, per core); env rows are '
+        'medians over 50-step chunks.')
 
 
 def main():
