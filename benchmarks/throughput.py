@@ -165,6 +165,20 @@ def _env(cls, **kwargs):
              **kwargs)
 
 
+def _adopt_copied_state(env):
+  """Lets a fast env take a state copied into its MjData as its last step's end.
+
+  With `legacy_step` the fast path runs Composer's loop for a step whose start
+  state was written from outside (the copy), which would charge the copied-into
+  envs, not the one copied from, one slow step per chunk. The copy is a whole
+  MjData (derived quantities included), so the one-call step is valid from it.
+  """
+  plan = getattr(env, '_plan', None)
+  if plan is not None and getattr(plan, 'legacy', False):
+    import mujoco  # pylint: disable=g-import-not-at-top
+    mujoco.mj_getState(plan.model, plan.data, plan.end, mujoco.mjtState.mjSTATE_INTEGRATION)
+
+
 def env_rows(repeats, chunks, before=None):
   """µs per control step of raw physics and each environment, per state.
 
@@ -216,6 +230,7 @@ def env_rows(repeats, chunks, before=None):
         walls['raw'].append(wall() - w)
         for name, env in others.items():
           mujoco.mj_copyData(env.physics.data.ptr, model, data)
+          _adopt_copied_state(env)
           t, w = clock(), wall()
           for a in actions:
             env.step(a)
