@@ -230,6 +230,22 @@ def _get(obs, key: KeyPath):
   return obs
 
 
+_TOP_LEVEL = {}  # key tuple -> whether every key is a top-level str key (a few entries)
+
+
+def _all_top_level(keys) -> bool:
+  """Whether every key path is a str (a flat dict); memoised per key tuple."""
+  try:
+    return _TOP_LEVEL[keys]
+  except KeyError:
+    flat = all(isinstance(k, str) for k in keys)
+    if len(_TOP_LEVEL) < 256:
+      _TOP_LEVEL[keys] = flat
+    return flat
+  except TypeError:  # an unhashable sequence of keys (a list)
+    return all(isinstance(k, str) for k in keys)
+
+
 def flatten_observation(obs, keys: Sequence[KeyPath], out: Optional[np.ndarray] = None
                         ) -> np.ndarray:
   """Flattens an observation dict into one float32 vector in the order of ``keys``.
@@ -246,7 +262,10 @@ def flatten_observation(obs, keys: Sequence[KeyPath], out: Optional[np.ndarray] 
     KeyError: a key is missing from ``obs``.
     ValueError: ``out`` has the wrong size.
   """
-  arrays = [np.asarray(obs if k == () else _get(obs, k)) for k in keys]
+  if _all_top_level(keys):  # a flat dict: concatenate converts each entry itself
+    arrays = [obs[k] for k in keys]
+  else:
+    arrays = [np.asarray(obs if k == () else _get(obs, k)) for k in keys]
   if out is None:
     return np.concatenate(arrays, axis=None, dtype=np.float32)
   return np.concatenate(arrays, axis=None, out=out, casting='same_kind')
@@ -441,6 +460,11 @@ def _value(x: torch.Tensor, vf_layers) -> torch.Tensor:
 
 
 
+# The ufunc behind np.clip for float arrays with both bounds (numpy's _methods._clip
+# calls exactly this), without np.clip's two Python wrappers (~15 us a call here).
+_clip = (np._core.umath if hasattr(np, '_core') else np.core.umath).clip  # pylint: disable=protected-access
+
+
 def _to_env_action(u: np.ndarray, cfg: PPOConfig, low: np.ndarray,
                    high: np.ndarray) -> np.ndarray:
   """The env action for Gaussian samples ``u`` (..., A).
@@ -449,8 +473,8 @@ def _to_env_action(u: np.ndarray, cfg: PPOConfig, low: np.ndarray,
   ``u`` clipped to [-1, 1] and mapped onto [low, high].
   """
   if cfg.action_map == 'clip':
-    return np.clip(u, low, high)
-  return low + (np.clip(u, -1.0, 1.0) + 1.0) * (0.5 * (high - low))
+    return _clip(u, low, high)
+  return low + (_clip(u, -1.0, 1.0) + 1.0) * (0.5 * (high - low))
 
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -670,8 +694,8 @@ class _Envs:
       self.normalizer.update(self.obs)  # VecNormalize.reset updates with the first obs
     self.inputs = self.network_input(self.obs)  # network input of the current observations
     self.carried_action = None  # PPO1: first action of the next batch, drawn before the update
-    self.ep_return = np.zeros(n)
-    self.ep_len = np.zeros(n, np.int64)
+    self.ep_return = [0.0] * n  # Python floats: float64 sums, without numpy scalars
+    self.ep_len = [0] * n
     self.ep_count = [0] * n
 
   def network_input(self, raw: np.ndarray) -> np.ndarray:
@@ -699,6 +723,8 @@ def _rollout(envs: _Envs, net: _Net, gens, t_len: int, steps_done: int, start: f
       mean = net.policy_mean(torch.from_numpy(inputs).unsqueeze(1)).squeeze(1).numpy()
     return mean + act_std * z
 
+  members, keys, act_shape = list(enumerate(envs.envs)), envs.keys, envs.act_shape
+  ep_return, ep_len, cfg = envs.ep_return, envs.ep_len, envs.cfg
   for t in range(t_len):
     b.observations[t], b.inputs[t] = envs.obs, envs.inputs
     if t == 0 and envs.carried_action is not None:
@@ -706,30 +732,34 @@ def _rollout(envs: _Envs, net: _Net, gens, t_len: int, steps_done: int, start: f
     else:
       a, b.noise[t] = sample(b.inputs[t], noise[t]), noise[t]
     b.actions[t] = a
-    env_a = _to_env_action(a.astype(np.float64), envs.cfg, envs.low, envs.high)
-    for i, env in enumerate(envs.envs):
-      ts = env.step(env_a[i].reshape(envs.act_shape))
-      b.rewards[t, i] = ts.reward
-      envs.ep_return[i] += ts.reward
-      envs.ep_len[i] += 1
-      flatten_observation(ts.observation, envs.keys, out=following[i])
+    env_a = _to_env_action(a.astype(np.float64), cfg, envs.low, envs.high)
+    rewards, resets = b.rewards[t], []
+    for i, env in members:
+      ts = env.step(env_a[i].reshape(act_shape))
+      rewards[i] = ts.reward
+      ep_return[i] += float(ts.reward)  # a float64 sum, as numpy's
+      ep_len[i] += 1
+      flatten_observation(ts.observation, keys, out=following[i])
       if ts.last():
         b.ends[t, i] = True
         b.terminals[t, i] = ts.discount == 0.0
         envs.ep_count[i] += 1
         if on_episode is not None:
           on_episode(i, dict(episode=envs.ep_count[i], steps=steps_done + t + 1,
-                             **{'return': float(envs.ep_return[i])},
-                             length=int(envs.ep_len[i]),
+                             **{'return': ep_return[i]}, length=ep_len[i],
                              wall_time_s=time.perf_counter() - start))
-        envs.ep_return[i], envs.ep_len[i] = 0.0, 0
-        flatten_observation(env.reset().observation, envs.keys, out=envs.obs[i])
-      else:
-        envs.obs[i] = following[i]
+        ep_return[i], ep_len[i] = 0.0, 0
+        resets.append((i, env.reset().observation))
+    np.copyto(envs.obs, following)
+    for i, observation in resets:  # the obs returned: the reset's at an episode end
+      flatten_observation(observation, keys, out=envs.obs[i])
     if envs.normalizer is not None:
       envs.normalizer.update(envs.obs)  # as VecNormalize: the obs returned (reset at an end)
-    envs.inputs = envs.network_input(envs.obs)
-    b.next_inputs[t] = envs.network_input(following)
+      envs.inputs = envs.normalizer.normalize(envs.obs)
+      b.next_inputs[t] = envs.normalizer.normalize(following)
+    else:
+      envs.inputs = envs.obs.copy()
+      np.copyto(b.next_inputs[t], following)
   envs.carried_action = ((sample(envs.inputs, noise[t_len]), noise[t_len])
                          if envs.cfg.stale_first_action else None)
   return b
@@ -1064,6 +1094,95 @@ class Agent:
       path: destination file (conventionally ``*.pt``); its directory must exist.
     """
     atomic.atomic_write(path, self.to_bytes())
+
+
+class BatchedPolicy:
+  """Deterministic actions of N trained agents from one batched forward.
+
+  The agents' parameter rows are stacked into (N, in, out) layers and applied with
+  the same ``torch.baddbmm`` kernels as training acts with, so member i's action
+  is ``agents[i].act(observation, deterministic=True)`` up to the rounding of the
+  batched kernels (identical to N=1 on some CPUs, ~1e-7 apart on others; see the
+  module docstring). Observations are flattened and normalised per member exactly
+  as ``Agent.act`` does. The agents' current parameters are copied at
+  construction: build a new one after changing them.
+
+  Args:
+    agents: N ``Agent`` with the same config and the same observation and action
+      specs (e.g. the members of one ``train_batched`` group).
+
+  Raises:
+    ValueError: no agents, or their configs or specs differ.
+  """
+
+  def __init__(self, agents: Sequence['Agent']):
+    agents = list(agents)
+    if not agents:
+      raise ValueError('BatchedPolicy needs at least one agent')
+    first = agents[0]
+    for j, a in enumerate(agents[1:], 1):
+      if a.config != first.config:
+        raise ValueError(f'agents[{j}] has another config than agents[0]')
+      diffs = _spec_differences(first.observation_signature, first.action_signature,
+                                a.observation_signature, a.action_signature)
+      if a.observation_keys != first.observation_keys:
+        diffs.append('observation keys differ')
+      if diffs:
+        raise ValueError(f'agents[{j}] spec differs from agents[0]: ' + '; '.join(diffs))
+    self.config, self.n = first.config, len(agents)
+    self._keys = first.observation_keys
+    self._layout = first._layout  # pylint: disable=protected-access
+    flat = torch.cat([a._params.flat.detach() for a in agents])  # pylint: disable=protected-access
+    self._pi_layers = _Params(self._layout, flat, with_grad=False).layers('pi')
+    self._normalizer = None
+    if first.config.normalize_observations:
+      self._normalizer = ObsNormalizer(self.n, self._layout.obs_dim, first.config.obs_clip)
+      for i, a in enumerate(agents):
+        norm = a._normalizer  # pylint: disable=protected-access
+        self._normalizer.mean[i], self._normalizer.var[i] = norm.mean[0], norm.var[0]
+        self._normalizer.count[i] = norm.count[0]
+    self._low, self._high = first._low, first._high  # pylint: disable=protected-access
+    self._act_shape = first._act_shape  # pylint: disable=protected-access
+    self._buf = np.zeros((self.n, self._layout.obs_dim), np.float32)
+
+  def act(self, observations: Sequence[Any]) -> List[Optional[np.ndarray]]:
+    """Deterministic actions for one observation per member.
+
+    Args:
+      observations: N TimeStep observations, in member order; None for a member
+        that needs no action this call (e.g. its episodes are over).
+
+    Returns:
+      N float64 arrays in the env's action space (spec shape, within its bounds),
+      None where the observation was None.
+    """
+    if len(observations) != self.n:
+      raise ValueError(f'need {self.n} observations (None for members without), got '
+                       f'{len(observations)}')
+    buf = self._buf
+    for i, obs in enumerate(observations):
+      if obs is None:
+        buf[i] = 0.0  # computed and discarded: members do not mix in a batched forward
+      else:
+        flatten_observation(obs, self._keys, out=buf[i])
+    x = buf if self._normalizer is None else self._normalizer.normalize(buf)
+    with torch.inference_mode():
+      mean = _policy_mean(torch.from_numpy(x.copy()).unsqueeze(1), self._pi_layers,
+                          self._layout.act_dim)[:, 0]
+      u = mean.numpy().astype(np.float64)
+    env_a = _to_env_action(u, self.config, self._low, self._high)
+    return [None if obs is None else env_a[i].reshape(self._act_shape)
+            for i, obs in enumerate(observations)]
+
+
+def act_batched(agents: Sequence['Agent'], observations: Sequence[Any]
+                ) -> List[Optional[np.ndarray]]:
+  """``BatchedPolicy(agents).act(observations)``: deterministic actions of N agents.
+
+  For many steps build one ``BatchedPolicy`` and call its ``act`` (this re-stacks
+  the parameters on every call).
+  """
+  return BatchedPolicy(agents).act(observations)
 
 
 def load(path: str, env=None) -> Agent:
