@@ -16,6 +16,9 @@ One run measures, on `roll` with sensing `force`, one torch thread:
   chunks, so before and after come from one run;
   learner rows: `ppo.train` (one seed) and `ppo.train_batched` (N seeds), the
   training loop alone;
+  the physics share: one group of runs of the default length end to end in this
+  process (the worker's own code) with MuJoCo's step calls timed, so the ratio to
+  the physics ceiling is taken on the states the runs visit;
   end-to-end rows: `run_experiment.py` in a fresh process (start-up, compile,
   training, evaluation, writing files) on 1 worker and on 2 workers, and
   stable-baselines3 PPO on the same runs in a fresh process (build, train,
@@ -348,6 +351,56 @@ def sweep_row(workers, runs, steps, eval_episodes):
   return row
 
 
+def physics_share_row(runs, steps, eval_episodes):
+  """One group of runs end to end in this process, with MuJoCo's steps timed.
+
+  `worker.run_group` builds, compiles, trains, evaluates and serialises the runs
+  (the sweep's own code, without the interpreter start-up and imports of a worker
+  process); every `mujoco.mj_step` / `mj_step1` / `mj_step2` call is timed in
+  thread CPU time. The physics share of the CPU time is the fraction of the
+  physics ceiling reached on the states these runs actually visit (a policy that
+  learns to close the hand makes physics dearer than the random state's ceiling).
+  The timers add about 1 µs per call, counted in neither share.
+  """
+  import mujoco  # pylint: disable=g-import-not-at-top
+  from experiment import config as config_lib  # pylint: disable=g-import-not-at-top
+  from experiment import worker  # pylint: disable=g-import-not-at-top
+  out_dir = tempfile.mkdtemp(prefix='hand_suite_share_')
+  cfg = config_lib.make_config(tasks='roll', sensing='force', num_runs=runs,
+                               total_steps=steps, group_size=runs,
+                               eval_episodes=eval_episodes, results_dir=out_dir)
+  specs = config_lib.plan_runs(cfg)
+  spent = [0.0, 0]
+  names = ('mj_step', 'mj_step1', 'mj_step2')
+  originals = {n: getattr(mujoco, n) for n in names}
+
+  def timed(fn):
+    def call(*a):
+      t = time.thread_time()
+      fn(*a)
+      spent[0] += time.thread_time() - t
+      spent[1] += 1
+    return call
+
+  events = []
+  try:
+    for n in names:
+      setattr(mujoco, n, timed(originals[n]))
+    cpu = time.process_time()
+    worker.run_group(specs, [s.run_id for s in specs], None, events.append)
+    cpu = time.process_time() - cpu
+  finally:
+    for n in names:
+      setattr(mujoco, n, originals[n])
+    shutil.rmtree(out_dir, ignore_errors=True)
+  failures = [e for e in events if e[0] == 'failure']
+  if failures:
+    raise RuntimeError(f'physics share: a run failed: {failures[0][2]}')
+  samples = sum(int(e[1]['summary']['train_samples']) for e in events if e[0] == 'result')
+  return {'cpu_s': cpu, 'physics_s': spent[0], 'calls': spent[1], 'samples': samples,
+          'share': spent[0] / cpu, 'cpu_sps': samples / cpu, 'runs': runs, 'steps': steps}
+
+
 def sb3_child(steps, eval_episodes, seed):
   """One SB3 run end to end: build, train, evaluate, save."""
   from benchmarks import gym_adapter  # pylint: disable=g-import-not-at-top
@@ -452,6 +505,13 @@ def table(r):
     _row(rows, f"sweep end to end, {workers} worker{'s' * (workers > 1)}, "
          f"{s['runs']} runs x {s['steps']:,}",
          f"{cpu_sps:,.0f}/s", f'{cpu_sps / ceiling:.2f}', target, note)
+  share = r.get('physics_share')
+  if share:
+    _row(rows, f"one group end to end in-process, {share['runs']} runs x {share['steps']:,}: "
+         'physics share of CPU time', f"{share['share']:.2f}", f"{share['share']:.2f}",
+         f">= {TARGETS['sweep_ratio']}",
+         f"the ceiling of the states visited; {share['cpu_sps']:,.0f} samples/CPU s; "
+         'no process start-up')
   if r.get('sb3'):
     sb3 = r['sb3']
     factor = r['sweep_1w']['sps'] / sb3['sps']
@@ -543,6 +603,8 @@ def main():
     profile_env_step()
   r.update(learner_rows(args.ppo_steps, args.members))
   if not args.skip_end_to_end:
+    r['physics_share'] = physics_share_row(args.sweep_runs, args.sweep_steps,
+                                           args.eval_episodes)
     r['sweep_1w'] = sweep_row(1, args.sweep_runs, args.sweep_steps, args.eval_episodes)
     r['sweep_2w'] = sweep_row(2, 2 * args.sweep_runs, args.sweep_steps, args.eval_episodes)
     r['sb3'] = sb3_row(args.sb3_runs, args.sb3_steps, args.eval_episodes)
