@@ -278,7 +278,19 @@ def _claims_section(loaded: Dict[str, Loaded]) -> List[str]:
             f'{_count(c.runs_needed)} | {"**" + v + "**" if i == 0 else ""} |')
       said.append(f'**{v}** on `{directory}` ({why}): ' + '; '.join(c.text() for c in comps))
     words.append(f'- **{claim.key}** ({claim.text}): ' + '. '.join(said) + '.')
+  interim = [f'`{d}` has ' + ', '.join(
+      f'{lv} {n}' for lv, n in _finished(l).items()) + f' of its planned '
+      f'{l.sweep.n_planned} runs per level'
+             for d, l in loaded.items() if min(_finished(l).values()) < l.sweep.n_planned]
+  if interim:
+    words.append('These verdicts are interim: ' + '; '.join(interim) + '.')
   return lines + [''] + words + ['']
+
+
+def _finished(loaded: 'Loaded') -> Dict[str, int]:
+  """Finished runs per planned level (the fewest over the sweep's conditions)."""
+  return {lv: min(len(c.runs.get(lv, [])) for c in loaded.conditions.values())
+          for lv in loaded.sweep.levels}
 
 
 def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
@@ -428,12 +440,8 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
       lines.append(f'| {sweep.what} | `{sweep.preset}` | {_samples(sweep.samples)} | not '
                    f'run yet ({sweep.n_planned} × {", ".join(sweep.levels)}) | | |')
       continue
-    counts = {}
-    for cond in l.conditions.values():
-      for lv, runs in cond.runs.items():
-        counts[lv] = counts.get(lv, 0) + len(runs)
     per_cond = len(l.conditions)
-    done = ', '.join(f'{lv} {counts.get(lv, 0) // max(per_cond, 1)}' for lv in sweep.levels)
+    done = ', '.join(f'{lv} {n}' for lv, n in _finished(l).items())
     m = l.manifest or {}
     cpu = m.get('cpu') or {}
     machine = f'{cpu.get("model", "?")} ({cpu.get("isa_level", "?")})' if cpu else '?'
