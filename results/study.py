@@ -308,43 +308,29 @@ def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
   for directory in with_nulls:
     cond = _main_condition(loaded[directory])
     lines += [f'`{directory}`:', '']
-    rows = tables.pair_rows(cond, MEASURE)
     for null, real in measures_lib.NULL_OF.items():
       effect = compare(cond, real, 'none')
-      vs_real = _control(rows, cond, real, null)
-      vs_none = _control(rows, cond, null, 'none')
+      vs_real, vs_none = compare(cond, real, null), compare(cond, null, 'none')
       if effect is None or vs_real is None or vs_none is None:
         continue
-      lines.append(f'- {real}: {effect.text()}; {vs_real}; {vs_none}. '
-                   + _null_reading(effect, rows, real, null))
+      lines.append(f'- {real}: {effect.text()}; {_control(vs_real)}; '
+                   f'{_control(vs_none)}. ' + _null_reading(effect, vs_real, vs_none))
     lines.append('')
   return lines
 
 
-def _control_row(rows, a, b):
-  for r in rows:
-    if (r['level_x'], r['level_y']) in ((a, b), (b, a)):
-      return r, 1.0 if r['level_x'] == a else -1.0
-  return None, 1.0
+def _control(c: Comparison) -> str:
+  """A control pair in brief; its Holm p is the control family's."""
+  return (f'{c.a} − {c.b} = {_signed(c.rad_s)} rad/s (p = {tables.fmt_p(c.p)}, control '
+          f'Holm {tables.fmt_p(c.p_holm)}, N = {c.n_a}/{c.n_b})')
 
 
-def _control(rows, cond, a, b) -> Optional[str]:
-  r, sign = _control_row(rows, a, b)
-  if r is None:
-    return None
-  return (f'{a} − {b} = {_signed(cond.timing.rad_per_s(sign * r["mean_diff"]))} rad/s '
-          f'(p = {tables.fmt_p(r["p_student"])}, control Holm '
-          f'{tables.fmt_p(r["p_student_holm"])}, N = {r["n_x"]}/{r["n_y"]})')
-
-
-def _null_reading(effect: Comparison, rows, real: str, null: str) -> str:
+def _null_reading(effect: Comparison, vs_real: Comparison, vs_none: Comparison) -> str:
   """What the control pairs say about the real level's effect, in one sentence."""
-  r_real, s_real = _control_row(rows, real, null)
-  r_none, s_none = _control_row(rows, null, 'none')
-  sig_real = r_real['p_student_holm'] < ALPHA
-  real_beats = sig_real and s_real * r_real['mean_diff'] > 0
-  real_loses = sig_real and s_real * r_real['mean_diff'] < 0
-  null_helps = r_none['p_student_holm'] < ALPHA and s_none * r_none['mean_diff'] > 0
+  real, null = vs_real.a, vs_real.b
+  real_beats = vs_real.significant and vs_real.diff > 0
+  real_loses = vs_real.significant and vs_real.diff < 0
+  null_helps = vs_none.significant and vs_none.diff > 0
   found = ([f'the uninformative {null} beats none'] if null_helps else []) + (
       [f'{real} beats its null'] if real_beats else []) + (
           [f'{null} beats {real} itself'] if real_loses else [])
