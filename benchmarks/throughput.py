@@ -24,6 +24,8 @@ One run measures, on `roll` with sensing `force`, one torch thread:
   stable-baselines3 PPO on the same runs in a fresh process (build, train,
   the same evaluation episodes, save); CPU steal (and the CPU time other
   processes took) is read from /proc/stat during each multi-process row;
+  raw physics in 2 processes at once against 1 alone, the machine's own
+  ceiling for the 2-worker scaling (`--physics_scaling_only` runs only this);
   the paper's full study (3.3e8 samples) projected from the end-to-end rate,
   beside the physics-only bound on this machine's cores.
 
@@ -401,6 +403,49 @@ def physics_share_row(runs, steps, eval_episodes):
           'share': spent[0] / cpu, 'cpu_sps': samples / cpu, 'runs': runs, 'steps': steps}
 
 
+def physics_child(steps):
+  """Raw physics alone (random activations), started on a line from stdin so that
+  concurrent children overlap; prints its samples per wall second."""
+  import mujoco  # pylint: disable=g-import-not-at-top
+  env = _load(True)
+  env.reset()
+  model, data = env.physics.model.ptr, env.physics.data.ptr
+  actions = np.random.RandomState(0).uniform(0, 0.4, size=(CHUNK, 9))
+  print('ready', flush=True)
+  sys.stdin.readline()
+  t = time.perf_counter()
+  for i in range(steps):
+    data.ctrl[:] = actions[i % CHUNK]
+    mujoco.mj_step(model, data, 5)
+  print(json.dumps({'sps': steps / (time.perf_counter() - t)}), flush=True)
+
+
+def physics_scaling_row(steps):
+  """Raw physics in 2 processes at once against 1 alone: this machine's own ceiling
+  for the 2-worker scaling (shared caches, SMT siblings or a hypervisor that
+  cannot run both vCPUs at full speed all show here, with no Python of ours in
+  the timed loop)."""
+  cmd = [sys.executable, os.path.abspath(__file__), '--_physics_child', f'--ppo_steps={steps}']
+
+  def run(n):
+    procs = [subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True) for _ in range(n)]
+    for p in procs:
+      while p.stdout.readline().strip() != 'ready':
+        pass
+    before = _proc_stat()
+    for p in procs:
+      p.stdin.write('go\n')
+      p.stdin.flush()
+    rates = [json.loads(p.communicate()[0].strip().splitlines()[-1])['sps'] for p in procs]
+    busy, steal, total = (a - b for a, b in zip(_proc_stat(), before))
+    return sum(rates), steal / total if total else float('nan'), busy / total
+  one, _, _ = run(1)
+  two, steal, busy = run(2)
+  return {'one_sps': one, 'two_sps': two, 'scaling': two / one, 'steal': steal,
+          'busy': busy, 'steps': steps}
+
+
 def sb3_child(steps, eval_episodes, seed):
   """One SB3 run end to end: build, train, evaluate, save."""
   from benchmarks import gym_adapter  # pylint: disable=g-import-not-at-top
@@ -502,9 +547,19 @@ def table(r):
       note = f"{scaling:.2f}x 1 worker in wall time (target >= {TARGETS['scaling']}x); " + note
       if s['steal'] > 0.05 or s['others'] > 0.10:
         note += '; this machine cannot show the 2-worker figure (not idle)'
+      scale = r.get('physics_scaling')
+      if scale and scale['scaling'] < TARGETS['scaling']:
+        note += (f"; raw physics alone scales {scale['scaling']:.2f}x here, so "
+                 f"{TARGETS['scaling']}x cannot be shown on this machine")
     _row(rows, f"sweep end to end, {workers} worker{'s' * (workers > 1)}, "
          f"{s['runs']} runs x {s['steps']:,}",
          f"{cpu_sps:,.0f}/s", f'{cpu_sps / ceiling:.2f}', target, note)
+  scale = r.get('physics_scaling')
+  if scale:
+    _row(rows, 'raw physics, 2 processes vs 1', f"{scale['scaling']:.2f}x", '', '',
+         f"this machine's own ceiling for the 2-worker scaling (no Python of ours timed); "
+         f"wall {scale['one_sps']:,.0f} samples/s alone, {scale['two_sps']:,.0f}/s in 2 "
+         f"processes; steal {scale['steal']:.0%}")
   share = r.get('physics_share')
   if share:
     _row(rows, f"one group end to end in-process, {share['runs']} runs x {share['steps']:,}: "
@@ -576,6 +631,9 @@ def main():
   parser.add_argument('--skip_end_to_end', action='store_true')
   parser.add_argument('--out', default=os.path.join(tempfile.gettempdir(), 'throughput.json'))
   parser.add_argument('--_sb3_child', action='store_true', help=argparse.SUPPRESS)
+  parser.add_argument('--_physics_child', action='store_true', help=argparse.SUPPRESS)
+  parser.add_argument('--physics_scaling_only', action='store_true',
+                      help='only the raw-physics 2-process row (about 1 min)')
   args = parser.parse_args()
   quick = dict(repeats=1, chunks=4, ppo_steps=1024, members=2, sweep_steps=2048,
                sweep_runs=1, sb3_steps=1024, eval_episodes=1)
@@ -590,6 +648,13 @@ def main():
   torch.set_num_threads(1)
   if args._sb3_child:  # pylint: disable=protected-access
     sb3_child(args.sb3_steps, args.eval_episodes, args.seed)
+    return
+  if args._physics_child:  # pylint: disable=protected-access
+    physics_child(args.ppo_steps)
+    return
+  scaling_steps = 50_000 if not args.quick else 1_000
+  if args.physics_scaling_only:
+    print(json.dumps(physics_scaling_row(scaling_steps)))
     return
 
   r = {'date': time.strftime('%Y-%m-%d %H:%M'), 'cpu': cpu_description(),
@@ -607,6 +672,7 @@ def main():
                                            args.eval_episodes)
     r['sweep_1w'] = sweep_row(1, args.sweep_runs, args.sweep_steps, args.eval_episodes)
     r['sweep_2w'] = sweep_row(2, 2 * args.sweep_runs, args.sweep_steps, args.eval_episodes)
+    r['physics_scaling'] = physics_scaling_row(scaling_steps)
     r['sb3'] = sb3_row(args.sb3_runs, args.sb3_steps, args.eval_episodes)
   print_table(r)
   from agents import atomic  # pylint: disable=g-import-not-at-top
