@@ -236,12 +236,13 @@ def load(reference_dir: str) -> Dict[str, Loaded]:
   return out
 
 
-def _main_condition(loaded: Loaded) -> measures_lib.Condition:
-  """The condition named after the sweep's task (the sweep's only one, if single)."""
+def _main_condition(loaded: Loaded) -> Optional[measures_lib.Condition]:
+  """The sweep's only condition, or the one named after its directory; None for a
+  grid of conditions (the continuum)."""
   conds = loaded.conditions
   if len(conds) == 1:
     return next(iter(conds.values()))
-  return conds[loaded.sweep.directory]
+  return conds.get(loaded.sweep.directory)
 
 
 # ---------------------------------------------------------------------------- sections
@@ -300,9 +301,9 @@ def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
            'episode, redrawn each step), so it carries the extra input dimensions and '
            'their marginal statistics but no information about the current state. '
            'Holm adjusts across the four control pairs.', '']
-  with_nulls = [d for d, l in loaded.items()
-                if any(lv in _main_condition(l).values.get(MEASURE, {})
-                       for lv in measures_lib.NULL_OF)]
+  with_nulls = [d for d, l in loaded.items() if _main_condition(l) is not None
+                and any(lv in _main_condition(l).values.get(MEASURE, {})
+                        for lv in measures_lib.NULL_OF)]
   if not with_nulls:
     return lines + ['Not run yet.', '']
   for directory in with_nulls:
@@ -357,22 +358,39 @@ def _continuum_section(loaded: Dict[str, Loaded]) -> List[str]:
   if l is None:
     return lines + ['Not run yet.', '']
   points = []
-  for name, cond in l.conditions.items():
+  for cond in l.conditions.values():
     k = cond.task_kwargs.get('hinge_stiffness')
     c = compare(cond, 'force', 'none')
     if k is not None and c is not None:
-      points.append((float(k), c))
+      means = {lv: cond.timing.rad_per_s(float(cond.values[MEASURE][lv].mean()))
+               for lv in ('none', 'force')}
+      points.append((float(k), c, means))
   points.sort(key=lambda t: t[0])
-  lines += ['| hinge stiffness (N·m/rad) | force − none, rad/s [95% CI] | Student p | '
-            'Holm | N |', '|---:|---:|---:|---:|---:|']
-  for k, c in points:
-    lines.append(f'| {tables.fmt(k)} | {_signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
+  lines += ['The springdamper is off, so stiffness 0 is `roll`\'s free hinge. Mean '
+            'rotation rate of each level and the force effect, per stiffness:', '',
+            '| hinge stiffness (N·m/rad) | none, rad/s | force, rad/s | force − none, rad/s '
+            '[95% CI] | Student p | Holm | N |', '|---:|---:|---:|---:|---:|---:|---:|']
+  for k, c, means in points:
+    lines.append(f'| {k:g} | {tables.fmt(means["none"])} | {tables.fmt(means["force"])} | '
+                 f'{_signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
                  f'{tables.fmt(c.hi_rad_s)}] | {tables.fmt_p(c.p)} | '
                  f'{tables.fmt_p(c.p_holm)} | {c.n_a}/{c.n_b} |')
-  sig = [tables.fmt(k) for k, c in points if c.significant]
+  points = [(k, c) for k, c, _ in points]
+  sig = [f'{k:g}' for k, c in points if c.significant]
   lines += ['', 'Holm here is within each stiffness (one pair). Force beats none with '
-            'p < 0.05 at stiffness ' + (', '.join(sig) if sig else 'none of them') + '.', '']
-  return lines
+            'p < 0.05 at stiffness ' + (', '.join(sig) if sig else 'none of them') + '.']
+  if len(points) >= 3:
+    from scipy import stats  # pylint: disable=g-import-not-at-top
+    rho = stats.spearmanr([k for k, _ in points], [c.rad_s for _, c in points])
+    lines.append(f'Across the {len(points)} stiffnesses the force effect rises with '
+                 f'stiffness in rank order as Spearman ρ = {rho.statistic:+.2f} '
+                 f'(p = {tables.fmt_p(float(rho.pvalue))}, over {len(points)} points; '
+                 'descriptive).' if rho.statistic >= 0 else
+                 f'Across the {len(points)} stiffnesses the force effect falls with '
+                 f'stiffness in rank order as Spearman ρ = {rho.statistic:+.2f} '
+                 f'(p = {tables.fmt_p(float(rho.pvalue))}, over {len(points)} points; '
+                 'descriptive).')
+  return lines + ['']
 
 
 def _trimming_section(loaded: Dict[str, Loaded]) -> List[str]:
@@ -387,6 +405,8 @@ def _trimming_section(loaded: Dict[str, Loaded]) -> List[str]:
   any_rows = False
   for directory, l in loaded.items():
     cond = _main_condition(l)
+    if cond is None:
+      continue
     rule = trimming.rule_for(cond.domain, cond.task)
     if rule is None or trimming.MEASURE not in cond.values or l.sweep.preset != 'paper':
       continue
@@ -400,19 +420,61 @@ def _trimming_section(loaded: Dict[str, Loaded]) -> List[str]:
   return lines + ([''] if any_rows else ['', 'No sweep to trim yet.', ''])
 
 
+def effect_difference(c1: measures_lib.Condition, c2: measures_lib.Condition,
+                      a: str = 'force', b: str = 'none',
+                      measure: str = MEASURE) -> Dict[str, float]:
+  """(a − b on c1) − (a − b on c2): does the effect differ between two sweeps?
+
+  A contrast of four independent group means with Welch's standard error and
+  Welch–Satterthwaite degrees of freedom; differences in return units.
+  """
+  groups = [(c1.values[measure][a], 1.0), (c1.values[measure][b], -1.0),
+            (c2.values[measure][a], -1.0), (c2.values[measure][b], 1.0)]
+  est = sum(w * float(x.mean()) for x, w in groups)
+  parts = [float(x.var(ddof=1)) / x.size for x, _ in groups]
+  se = math.sqrt(sum(parts))
+  df = sum(parts) ** 2 / sum(v * v / (x.size - 1) for v, (x, _) in zip(parts, groups))
+  from scipy import stats  # pylint: disable=g-import-not-at-top
+  half = float(stats.t.ppf(0.975, df)) * se
+  p = float(2 * stats.t.sf(abs(est) / se, df)) if se > 0 else float('nan')
+  return {'diff': est, 'lo': est - half, 'hi': est + half, 'p': p, 'df': df}
+
+
 def _preset_section(loaded: Dict[str, Loaded]) -> List[str]:
   lines = ['## Does the learner preset change the answer?', '']
   if 'roll_damped_modern' not in loaded or 'roll_damped' not in loaded:
     return lines + ['Not run yet (`roll_damped` under `modern`, none and force).', '']
-  out = []
+  out, comps, means = [], {}, {}
   for directory in ('roll_damped', 'roll_damped_modern'):
     cond = _main_condition(loaded[directory])
-    c = compare(cond, 'force', 'none')
-    means = {lv: cond.timing.rad_per_s(float(v.mean()))
-             for lv, v in cond.values[MEASURE].items() if lv in ('none', 'force')}
-    out.append(f'- `{loaded[directory].sweep.preset}`: none {tables.fmt(means["none"])}, '
-               f'force {tables.fmt(means["force"])} rad/s; {c.text()}.')
-  return lines + out + ['']
+    preset = loaded[directory].sweep.preset
+    comps[preset] = compare(cond, 'force', 'none')
+    means[preset] = {lv: cond.timing.rad_per_s(float(v.mean()))
+                     for lv, v in cond.values[MEASURE].items() if lv in ('none', 'force')}
+    out.append(f'- `{preset}`: none {tables.fmt(means[preset]["none"])}, '
+               f'force {tables.fmt(means[preset]["force"])} rad/s; {comps[preset].text()}.')
+  paper, modern = (_main_condition(loaded[d]) for d in ('roll_damped', 'roll_damped_modern'))
+  d = effect_difference(paper, modern)
+  rad = paper.timing.rad_per_s
+  same_sign = (comps['paper'].diff > 0) == (comps['modern'].diff > 0)
+  sig = {k: c.significant for k, c in comps.items()}
+  out += ['', 'The force effect under `paper` minus the force effect under `modern`: '
+          f'{_signed(rad(d["diff"]))} rad/s [{tables.fmt(rad(d["lo"]))}, '
+          f'{tables.fmt(rad(d["hi"]))}], p = {tables.fmt_p(d["p"])} (Welch contrast of '
+          f'the four group means, {d["df"]:.1f} df). '
+          + ('The two presets point the same way (force above none)' if same_sign and
+             comps['paper'].diff > 0 else 'The two presets point different ways'
+             if not same_sign else 'Under both presets force lies below none')
+          + '; the force − none difference is '
+          + ('significant under both' if all(sig.values()) else
+             'significant under neither' if not any(sig.values()) else
+             f'significant under `{"paper" if sig["paper"] else "modern"}` only')
+          + ' (N ' + ' and '.join(f'{comps[k].n_a}/{comps[k].n_b} under `{k}`'
+                                    for k in ('paper', 'modern'))
+          + '), and the effects '
+          + ('differ between the presets (p < 0.05).' if d['p'] < ALPHA else
+             'cannot be told apart (p ≥ 0.05).'), '']
+  return lines + out
 
 
 def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:

@@ -449,11 +449,25 @@ def test_study_report_states_each_claim_from_the_runs(tmp_path):
                   levels=('none', 'touch', 'force', 'touch_null', 'force_null'))
   write_condition(str(ref / 'roll_damped'), 'roll_damped', 'roll_damped', n_runs=8,
                   shift={'none': 0, 'touch': 0, 'force': 0})
+  for k, force in ((0, 0), (10, 600), (1000, 1500)):  # the force effect grows with k
+    write_condition(str(ref / 'roll_damped_stiffness'), f'roll_damped-k{k}', 'roll_damped',
+                    levels=('none', 'force'), n_runs=6, shift={'none': 0, 'force': force},
+                    task_kwargs={'hinge_springdamper': 'none', 'hinge_stiffness': k})
+  write_condition(str(ref / 'roll_damped_modern'), 'roll_damped', 'roll_damped',
+                  levels=('none', 'force'), n_runs=8, shift={'none': 0, 'force': 3000})
   proc = subprocess.run([sys.executable, '-m', 'results.study', f'--reference_dir={ref}'],
                         capture_output=True, text=True, cwd=REPO, timeout=300,
                         env=dict(os.environ, PYTHONPATH=REPO), check=False)
   assert proc.returncode == 0, proc.stderr
   text = (ref / 'REPORT.md').read_text(encoding='utf-8')
+  continuum = text.split('## Along the continuum')[1].split('## What')[0]
+  assert [line.split('|')[1].strip() for line in continuum.splitlines()
+          if line.startswith('| ') and 'stiffness' not in line] == ['0', '10', '1000']
+  assert 'rises with stiffness in rank order as Spearman ρ = +1.00' in continuum
+  preset = text.split('## Does the learner preset')[1].split('## The sweeps')[0]
+  # force − none is 0 on roll_damped (paper) and 30 rad/s under modern: the effects differ.
+  assert 'significant under `modern` only' in preset
+  assert 'differ between the presets (p < 0.05)' in preset
   rows = {tuple(c.strip() for c in line.split('|')[1:4]): line for line in text.splitlines()
           if line.startswith('| C')}
   assert '**confirmed**' in rows[('C1', '`roll`', 'force − none (N 8/8)')]
@@ -480,3 +494,23 @@ def test_study_report_states_each_claim_from_the_runs(tmp_path):
   assert bad.stderr.strip().splitlines() == [
       f'study: error: {tmp_path / "missing"} is not a directory; give the directory '
       'holding the sweeps (--reference_dir)']
+
+
+def test_effect_difference_between_sweeps_by_hand():
+  """The preset check's contrast (a − b on one sweep) − (a − b on another), by hand."""
+  from results import study  # pylint: disable=g-import-not-at-top
+  from scipy import stats  # pylint: disable=g-import-not-at-top
+
+  class Cond:  # only what effect_difference reads: per-level values of the measure
+    def __init__(self, force, none):
+      self.values = {study.MEASURE: {'force': np.array(force, float),
+                                     'none': np.array(none, float)}}
+  # force − none: 2 − 0 on the first, 4 − 1 on the second: a contrast of −1.
+  # Welch: variances 1, 0, 4, 0 over n = 3, 3, 3, 4 -> se² = 1/3 + 4/3 = 5/3;
+  # df = (5/3)² / ((1/3)²/2 + (4/3)²/2) = 50/17.
+  d = study.effect_difference(Cond([1, 2, 3], [0, 0, 0]), Cond([2, 4, 6], [1, 1, 1, 1]))
+  se, df = math.sqrt(5 / 3), 50 / 17
+  assert d['diff'] == pytest.approx(-1.0)
+  assert d['df'] == pytest.approx(df)
+  assert d['p'] == pytest.approx(2 * stats.t.sf(1 / se, df))
+  assert d['hi'] - d['lo'] == pytest.approx(2 * stats.t.ppf(0.975, df) * se)
