@@ -431,8 +431,11 @@ def physics_scaling_row(steps):
     procs = [subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                               text=True) for _ in range(n)]
     for p in procs:
-      while p.stdout.readline().strip() != 'ready':
-        pass
+      line = p.stdout.readline()
+      while line and line.strip() != 'ready':
+        line = p.stdout.readline()
+      if not line:
+        raise RuntimeError('physics scaling: a child process exited before it started')
     before = _proc_stat()
     for p in procs:
       p.stdin.write('go\n')
