@@ -218,10 +218,13 @@ def compare(ours, sb3):
                 verdict='too few seeds')
   va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
   se = np.sqrt(va + vb)
-  df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
   diff = a.mean() - b.mean()
-  half = stats.t.ppf(0.975, df) * se
-  p = stats.ttest_ind(a, b, equal_var=False).pvalue
+  if se == 0:  # every seed of both at one score each (a solved task): exact
+    half, p = 0.0, float('nan')
+  else:
+    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
+    half = stats.t.ppf(0.975, df) * se
+    p = 2 * stats.t.sf(abs(diff) / se, df)  # Welch's t-test
   lo = diff - half
   verdict = 'non-inferior' if lo > -0.1 * b.mean() else 'not shown non-inferior'
   return dict(p=float(p), diff=float(diff), lo=float(lo), hi=float(diff + half),

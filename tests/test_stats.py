@@ -228,3 +228,18 @@ def test_describe_and_compare_fields():
   assert c['p_welch'] == pytest.approx(0.07939, abs=5e-6)
   assert c['u_mannwhitney'] == 74.5 and c['prob_improvement'] == 0.745
   assert c['p_mannwhitney'] == pytest.approx(0.06933, abs=5e-6)
+
+
+def test_benchmark_non_inferiority_verdict_by_hand():
+  """benchmarks/ppo_vs_sb3.compare: Welch interval and the -10% margin, by hand."""
+  from benchmarks import ppo_vs_sb3  # pylint: disable=g-import-not-at-top
+  # ours 9, 10, 11 (mean 10, var 1); SB3 10, 10, 10, 10 -> diff 0, se = sqrt(1/3),
+  # df = (1/3)^2 / ((1/3)^2 / 2) = 2, half-width t(0.975, 2) * se = 4.303 * 0.5774.
+  c = ppo_vs_sb3.compare([9, 10, 11], [10, 10, 10, 10.0])
+  assert c['diff'] == 0.0
+  assert c['lo'] == pytest.approx(-4.302653 * math.sqrt(1 / 3), rel=1e-6)
+  assert c['verdict'] == 'not shown non-inferior'  # -2.48 < -1.0 (10% of 10)
+  assert ppo_vs_sb3.compare([100, 101, 99], [100, 100.0])['verdict'] == 'non-inferior'
+  # A solved task: every seed of both learners at 1000 -> an exact zero difference.
+  solved = ppo_vs_sb3.compare([1000.0] * 3, [1000.0] * 3)
+  assert (solved['lo'], solved['hi'], solved['verdict']) == (0.0, 0.0, 'non-inferior')
