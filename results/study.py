@@ -322,7 +322,8 @@ def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
 
 def _control(c: Comparison) -> str:
   """A control pair in brief; its Holm p is the control family's."""
-  return (f'{c.a} − {c.b} = {_signed(c.rad_s)} rad/s (p = {tables.fmt_p(c.p)}, control '
+  return (f'{c.a} − {c.b} = {_signed(c.rad_s)} rad/s [{tables.fmt(c.lo_rad_s)}, '
+          f'{tables.fmt(c.hi_rad_s)}] (p = {tables.fmt_p(c.p)}, control '
           f'Holm {tables.fmt_p(c.p_holm)}, N = {c.n_a}/{c.n_b})')
 
 
