@@ -344,7 +344,12 @@ def _null_reading(effect: Comparison, vs_real: Comparison, vs_none: Comparison) 
                if effect.significant else 'the readings\' information helps against '
                'the null, though not significantly against none')
   elif null_helps and not real_beats:
-    reading = 'the extra inputs, not the information in them, carry the benefit'
+    bound = (f'{real} does worse than {null} by at least {tables.fmt(-vs_real.hi_rad_s)} '
+             'rad/s' if vs_real.hi_rad_s < 0 else
+             f'what the information adds, {real} − {null}, is below '
+             f'{_signed(vs_real.hi_rad_s)} rad/s')
+    reading = ('the extra inputs, not the information in them, carry the benefit '
+               f'({bound} at 95% confidence)')
   elif null_helps and real_beats:
     reading = 'both the extra inputs and their information contribute'
   else:
