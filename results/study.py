@@ -499,12 +499,16 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
     m = l.manifest or {}
     cpu = m.get('cpu') or {}
     machine = f'{cpu.get("model", "?")} ({cpu.get("isa_level", "?")})' if cpu else '?'
-    timings = []
+    timings, unrecorded = [], 0
     for h in m.get('history', []):
       if h.get('wall_time_s') and h.get('training_samples'):
         timings.append(f'{h["wall_time_s"] / 60:.0f} min, '
                        f'{h["training_samples"] / h["wall_time_s"]:,.0f}/s '
                        f'({h.get("runs_finished")} runs)')
+      elif not h.get('ended'):
+        unrecorded += 1
+    if timings and unrecorded:
+      timings.append(f'{unrecorded} earlier command{"s" * (unrecorded > 1)} not recorded')
     lines.append(f'| {sweep.what} | `{sweep.preset}` | {_samples(sweep.samples)} | {done} '
                  f'({sweep.n_planned}{" per stiffness" if per_cond > 1 else ""}) | '
                  f'{machine} | {"; ".join(timings) or "not recorded"} |')
