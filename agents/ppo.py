@@ -462,7 +462,9 @@ def _value(x: torch.Tensor, vf_layers) -> torch.Tensor:
 
 # The ufunc behind np.clip for float arrays with both bounds (numpy's _methods._clip
 # calls exactly this), without np.clip's two Python wrappers (~15 us a call here).
-_clip = (np._core.umath if hasattr(np, '_core') else np.core.umath).clip  # pylint: disable=protected-access
+# np.clip (the public wrapper of the same ufunc, so the same results) where
+# numpy's private module layout is not the expected one.
+_clip = getattr(getattr(getattr(np, '_core', None), 'umath', None), 'clip', np.clip)  # pylint: disable=protected-access
 
 
 def _to_env_action(u: np.ndarray, cfg: PPOConfig, low: np.ndarray,

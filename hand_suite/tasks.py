@@ -424,7 +424,9 @@ def _number(value):
 # The ufuncs behind ndarray.sum and ndarray.clip (numpy's `_methods` calls exactly
 # these for a float array), called directly: the per-step check costs a few µs less.
 _SUM = np.add.reduce
-_CLIP = (np._core.umath if hasattr(np, '_core') else np.core.umath).clip  # pylint: disable=protected-access
+# np.clip (the public wrapper of the same ufunc, so the same results) where
+# numpy's private module layout is not the expected one.
+_CLIP = getattr(getattr(getattr(np, '_core', None), 'umath', None), 'clip', np.clip)  # pylint: disable=protected-access
 
 
 def _check_action(action, size, out=None):
