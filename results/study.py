@@ -26,6 +26,8 @@ import os
 import sys
 from typing import Dict, List, Optional, Sequence, Tuple
 
+import numpy as np
+
 from experiment import layout
 from results import measures as measures_lib
 from results import tables
@@ -294,6 +296,30 @@ def _finished(loaded: 'Loaded') -> Dict[str, int]:
           for lv in loaded.sweep.levels}
 
 
+def _reach_section(loaded: Dict[str, Loaded]) -> List[str]:
+  """Whether the spring task is within reach: the largest rotation any episode made."""
+  l = loaded.get('roll_spring')
+  if l is None:
+    return []
+  cond = _main_condition(l)
+  largest = max(float(np.abs(r.episodes['rotation_rad']).max())
+                for rs in cond.runs.values() for r in rs)
+  means = ', '.join(f'{lv} {tables.fmt(cond.timing.rad_per_s(float(v.mean())))}'
+                    for lv, v in cond.values[MEASURE].items())
+  n_eps = sum(r.episodes['rotation_rad'].size for rs in cond.runs.values() for r in rs)
+  return ['## Is Task 2 within reach?', '',
+          f'On `roll_spring` the largest rotation of the ball in any of the {n_eps:,} '
+          f'training episodes of its {sum(len(rs) for rs in cond.runs.values())} runs is '
+          f'{tables.fmt(largest)} rad, under 0.1 rad (a sixtieth of a turn) in every '
+          f'episode (mean rates over the last 10 episodes, rad/s: '
+          f'{means}). The differences tested for C3 and C4 there are differences between '
+          'levels that all leave the ball where the spring holds it; they say nothing '
+          'about sensing helping to roll it.' if largest < 0.1 else
+          f'On `roll_spring` the largest rotation of the ball in any of the {n_eps:,} '
+          f'training episodes is {tables.fmt(largest)} rad (mean rates over the last 10 '
+          f'episodes, rad/s: {means}).', '']
+
+
 def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
   lines = ['## Information or input dimension: the null controls', '',
            'A null level has exactly the spec of its real level and shows readings of '
@@ -527,6 +553,7 @@ def write_report(reference_dir: str) -> str:
            'are 100 × radians rotated per 10 s trial; differences are given in rad/s '
            '(radians / 10 s).', '']
   lines += _claims_section(loaded)
+  lines += _reach_section(loaded)
   lines += _nulls_section(loaded)
   lines += _continuum_section(loaded)
   lines += _trimming_section(loaded)
