@@ -47,6 +47,7 @@ class Sweep:
   n_planned: int
   samples: int
   preset: str = 'paper'
+  grid: bool = False  # a grid of conditions (the continuum), no one main condition
 
 
 # The study's design (README "Reference results"): sweeps 1-6.
@@ -56,7 +57,8 @@ DESIGN = (
     Sweep('roll_damped', '`roll_damped`, Task 1 with the authors\' hinge springdamper '
           '(0.9 s, ratio 1)', ('none', 'touch', 'force'), 50, 100_000),
     Sweep('roll_damped_stiffness', 'continuum: `roll_damped` with the springdamper off and '
-          'hinge stiffness 0, 1, 10, 100, 1000 N·m/rad', ('none', 'force'), 10, 100_000),
+          'hinge stiffness 0, 1, 10, 100, 1000 N·m/rad', ('none', 'force'), 10, 100_000,
+          grid=True),
     Sweep('roll_spring', '`roll_spring`, Task 2 as the paper\'s text defines it '
           '(30000 N·m/rad)', ('none', 'touch', 'force'), 5, 1_000_000),
     Sweep('roll_damped_modern', '`roll_damped` under the `modern` learner preset',
@@ -242,6 +244,8 @@ def _main_condition(loaded: Loaded) -> Optional[measures_lib.Condition]:
   """The sweep's only condition, or the one named after its directory; None for a
   grid of conditions (the continuum)."""
   conds = loaded.conditions
+  if loaded.sweep.grid:
+    return None
   if len(conds) == 1:
     return next(iter(conds.values()))
   return conds.get(loaded.sweep.directory)
