@@ -48,6 +48,7 @@ class Sweep:
   samples: int
   preset: str = 'paper'
   grid: bool = False  # a grid of conditions (the continuum), no one main condition
+  n_conditions: int = 1  # planned conditions
 
 
 # The study's design (README "Reference results"): sweeps 1-6.
@@ -58,7 +59,7 @@ DESIGN = (
           '(0.9 s, ratio 1)', ('none', 'touch', 'force'), 50, 100_000),
     Sweep('roll_damped_stiffness', 'continuum: `roll_damped` with the springdamper off and '
           'hinge stiffness 0, 1, 10, 100, 1000 N·m/rad', ('none', 'force'), 10, 100_000,
-          grid=True),
+          grid=True, n_conditions=5),
     Sweep('roll_spring', '`roll_spring`, Task 2 as the paper\'s text defines it '
           '(30000 N·m/rad)', ('none', 'touch', 'force'), 5, 1_000_000),
     Sweep('roll_damped_modern', '`roll_damped` under the `modern` learner preset',
@@ -285,10 +286,12 @@ def _claims_section(loaded: Dict[str, Loaded]) -> List[str]:
             f'{_count(c.runs_needed)} | {"**" + v + "**" if i == 0 else ""} |')
       said.append(f'**{v}** on `{directory}` ({why}): ' + '; '.join(c.text() for c in comps))
     words.append(f'- **{claim.key}** ({claim.text}): ' + '. '.join(said) + '.')
+  variants = {d for claim in CLAIMS for d, _ in claim.variants}
   interim = [f'`{d}` has ' + ', '.join(
       f'{lv} {n}' for lv, n in _finished(l).items()) + f' of its planned '
       f'{l.sweep.n_planned} runs per level'
-             for d, l in loaded.items() if min(_finished(l).values()) < l.sweep.n_planned]
+             for d, l in loaded.items()
+             if d in variants and min(_finished(l).values()) < l.sweep.n_planned]
   if interim:
     words.append('These verdicts are interim: ' + '; '.join(interim) + '.')
   return lines + [''] + words + ['']
@@ -311,17 +314,17 @@ def _reach_section(loaded: Dict[str, Loaded]) -> List[str]:
   means = ', '.join(f'{lv} {tables.fmt(cond.timing.rad_per_s(float(v.mean())))}'
                     for lv, v in cond.values[MEASURE].items())
   n_eps = sum(r.episodes['rotation_rad'].size for rs in cond.runs.values() for r in rs)
-  return ['## Is Task 2 within reach?', '',
-          f'On `roll_spring` the largest rotation of the ball in any of the {n_eps:,} '
+  text = (f'On `roll_spring` the largest rotation of the ball in any of the {n_eps:,} '
           f'training episodes of its {sum(len(rs) for rs in cond.runs.values())} runs is '
-          f'{tables.fmt(largest)} rad, under 0.1 rad (a sixtieth of a turn) in every '
-          f'episode (mean rates over the last 10 episodes, rad/s: '
-          f'{means}). The differences tested for C3 and C4 there are differences between '
-          'levels that all leave the ball where the spring holds it; they say nothing '
-          'about sensing helping to roll it.' if largest < 0.1 else
-          f'On `roll_spring` the largest rotation of the ball in any of the {n_eps:,} '
-          f'training episodes is {tables.fmt(largest)} rad (mean rates over the last 10 '
-          f'episodes, rad/s: {means}).', '']
+          f'{tables.fmt(largest)} rad')
+  if largest < 0.1:
+    text += (', under 0.1 rad (a sixtieth of a turn) in every episode (mean rates over '
+             f'the last 10 episodes, rad/s: {means}). The differences tested for C3 and C4 '
+             'there are differences between levels that all leave the ball where the '
+             'spring holds it; they say nothing about sensing helping to roll it.')
+  else:
+    text += f' (mean rates over the last 10 episodes, rad/s: {means}).'
+  return ['## Is Task 2 within reach?', '', text, '']
 
 
 def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
@@ -418,13 +421,10 @@ def _continuum_section(loaded: Dict[str, Loaded]) -> List[str]:
   if len(points) >= 3:
     from scipy import stats  # pylint: disable=g-import-not-at-top
     rho = stats.spearmanr([k for k, _ in points], [c.rad_s for _, c in points])
-    lines.append(f'Across the {len(points)} stiffnesses the force effect rises with '
-                 f'stiffness in rank order as Spearman ρ = {rho.statistic:+.2f} '
-                 f'(p = {tables.fmt_p(float(rho.pvalue))}, over {len(points)} points; '
-                 'descriptive).' if rho.statistic >= 0 else
-                 f'Across the {len(points)} stiffnesses the force effect falls with '
-                 f'stiffness in rank order as Spearman ρ = {rho.statistic:+.2f} '
-                 f'(p = {tables.fmt_p(float(rho.pvalue))}, over {len(points)} points; '
+    lines.append(f'Across the {len(points)} stiffnesses the force effect '
+                 f'{"rises" if rho.statistic >= 0 else "falls"} with stiffness in rank '
+                 f'order as Spearman ρ = {rho.statistic:+.2f} (p = '
+                 f'{tables.fmt_p(float(rho.pvalue))}, over {len(points)} points; '
                  'descriptive).')
   return lines + ['']
 
@@ -524,8 +524,14 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
       lines.append(f'| {sweep.what} | `{sweep.preset}` | {_samples(sweep.samples)} | not '
                    f'run yet ({sweep.n_planned} × {", ".join(sweep.levels)}) | | |')
       continue
-    per_cond = len(l.conditions)
     done = ', '.join(f'{lv} {n}' for lv, n in _finished(l).items())
+    if sweep.grid:
+      per = sorted(((float(c.task_kwargs.get('hinge_stiffness', 'nan')), c)
+                    for c in l.conditions.values()), key=lambda t: t[0])
+      done = '; '.join(f'stiffness {k:g}: ' + ', '.join(
+          f'{lv} {len(c.runs.get(lv, []))}' for lv in sweep.levels) for k, c in per)
+      if len(per) < sweep.n_conditions:
+        done += f'; {sweep.n_conditions - len(per)} of {sweep.n_conditions} not started'
     m = l.manifest or {}
     cpu = m.get('cpu') or {}
     machine = f'{cpu.get("model", "?")} ({cpu.get("isa_level", "?")})' if cpu else '?'
@@ -540,7 +546,7 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
     if timings and unrecorded:
       timings.append(f'{unrecorded} earlier command{"s" * (unrecorded > 1)} not recorded')
     lines.append(f'| {sweep.what} | `{sweep.preset}` | {_samples(sweep.samples)} | {done} '
-                 f'({sweep.n_planned}{" per stiffness" if per_cond > 1 else ""}) | '
+                 f'({sweep.n_planned}{" per stiffness" if sweep.grid else ""}) | '
                  f'{machine} | {"; ".join(timings) or "not recorded"} |')
   return lines + ['', 'A sweep command\'s wall time and rate are recorded in its '
                   'manifest.json history when it ends; sweeps run before that was '
