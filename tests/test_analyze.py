@@ -455,6 +455,9 @@ def test_study_report_states_each_claim_from_the_runs(tmp_path):
                     task_kwargs={'hinge_springdamper': 'none', 'hinge_stiffness': k})
   write_condition(str(ref / 'roll_damped_modern'), 'roll_damped', 'roll_damped',
                   levels=('none', 'force'), n_runs=8, shift={'none': 0, 'force': 3000})
+  # Task 2 out of reach: rotations of ~1e-3 rad in every episode.
+  write_condition(str(ref / 'roll_spring'), 'roll_spring', 'roll_spring', n_runs=3,
+                  dt=1e-6)
   proc = subprocess.run([sys.executable, '-m', 'results.study', f'--reference_dir={ref}'],
                         capture_output=True, text=True, cwd=REPO, timeout=300,
                         env=dict(os.environ, PYTHONPATH=REPO), check=False)
@@ -464,6 +467,9 @@ def test_study_report_states_each_claim_from_the_runs(tmp_path):
   assert [line.split('|')[1].strip() for line in continuum.splitlines()
           if line.startswith('| ') and 'stiffness' not in line] == ['0', '10', '1000']
   assert 'rises with stiffness in rank order as Spearman ρ = +1.00' in continuum
+  assert 'stiffness 1000: none 6, force 6; 2 of 5 not started' in text
+  reach = text.split('## Is Task 2 within reach?')[1].split('## Information')[0]
+  assert 'under 0.1 rad (a sixtieth of a turn) in every episode' in reach
   preset = text.split('## Does the learner preset')[1].split('## The sweeps')[0]
   # force − none is 0 on roll_damped (paper) and 30 rad/s under modern: the effects differ.
   assert 'significant under `modern` only' in preset
@@ -472,7 +478,6 @@ def test_study_report_states_each_claim_from_the_runs(tmp_path):
           if line.startswith('| C')}
   assert '**confirmed**' in rows[('C1', '`roll`', 'force − none (N 8/8)')]
   assert '**not confirmed**' in rows[('C1', '`roll_damped`', 'force − none (N 8/8)')]
-  assert 'not run yet' in rows[('C3', '`roll_spring`', 'touch − none, force')]
   # touch ~ none while force is 15 rad/s better: a benefit like force's is excluded.
   assert '**confirmed**' in rows[('C2', '`roll`', 'touch − none (N 8/8)')]
   # The same p-value as the sweep's own stats table.
