@@ -423,9 +423,8 @@ def _continuum_section(loaded: Dict[str, Loaded]) -> List[str]:
     rho = stats.spearmanr([k for k, _ in points], [c.rad_s for _, c in points])
     lines.append(f'Across the {len(points)} stiffnesses the force effect '
                  f'{"rises" if rho.statistic >= 0 else "falls"} with stiffness in rank '
-                 f'order as Spearman ρ = {rho.statistic:+.2f} (p = '
-                 f'{tables.fmt_p(float(rho.pvalue))}, over {len(points)} points; '
-                 'descriptive).')
+                 f'order as Spearman ρ = {rho.statistic:+.2f} (over {len(points)} '
+                 'points; descriptive, no test).')
   return lines + ['']
 
 
