@@ -211,23 +211,15 @@ def _mean_ci(x):
 
 def compare(ours, sb3):
   """Welch comparison: dict(p, diff, lo, hi, verdict)."""
-  from scipy import stats  # pylint: disable=g-import-not-at-top
+  from results import stats  # pylint: disable=g-import-not-at-top
   a, b = np.asarray(ours, float), np.asarray(sb3, float)
   if len(a) < 2 or len(b) < 2:
     return dict(p=float('nan'), diff=float('nan'), lo=float('nan'), hi=float('nan'),
                 verdict='too few seeds')
-  va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-  se = np.sqrt(va + vb)
-  diff = a.mean() - b.mean()
-  if se == 0:  # every seed of both at one score each (a solved task): exact
-    half, p = 0.0, float('nan')
-  else:
-    df = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))
-    half = stats.t.ppf(0.975, df) * se
-    p = 2 * stats.t.sf(abs(diff) / se, df)  # Welch's t-test
-  lo = diff - half
+  c = stats.welch_contrast([a, b], [1.0, -1.0])
+  diff, lo = c['diff'], c['lo']
   verdict = 'non-inferior' if lo > -0.1 * b.mean() else 'not shown non-inferior'
-  return dict(p=float(p), diff=float(diff), lo=float(lo), hi=float(diff + half),
+  return dict(p=c['p'], diff=float(diff), lo=float(lo), hi=float(c['hi']),
               verdict=verdict)
 
 

@@ -304,6 +304,37 @@ def welch_ci(x: Sequence[float], y: Sequence[float],
   return float(diff - half), float(diff + half)
 
 
+def welch_contrast(samples: Sequence[Sequence[float]], weights: Sequence[float],
+                   confidence: float = DEFAULT_CONFIDENCE) -> dict:
+  """A contrast sum_i w_i mean_i of independent samples, Welch-style.
+
+  Standard error sqrt(sum_i w_i^2 s_i^2 / n_i) and Welch-Satterthwaite degrees
+  of freedom; with weights (1, -1) this is Welch's interval and t-test of
+  mean(x) - mean(y), and with (1, -1, -1, 1) a difference of two differences.
+
+  Args:
+    samples: Independent samples, each with at least 2 values.
+    weights: One weight per sample.
+    confidence: Coverage of the interval, in (0, 1).
+
+  Returns:
+    Dict with diff (the contrast), lo, hi, p (two-sided) and df. If every
+    sample has variance 0 the contrast is exact: lo = hi = diff, p and df nan.
+  """
+  _check_confidence(confidence)
+  xs = [_as_1d(x, f'samples[{i}]') for i, x in enumerate(samples)]
+  est = sum(w * float(x.mean()) for x, w in zip(xs, weights))
+  parts = [w * w * float(x.var(ddof=1)) / x.size for x, w in zip(xs, weights)]
+  se2 = sum(parts)
+  if se2 == 0:
+    return {'diff': est, 'lo': est, 'hi': est, 'p': float('nan'), 'df': float('nan')}
+  df = se2 ** 2 / sum(v * v / (x.size - 1) for v, x in zip(parts, xs))
+  se = math.sqrt(se2)
+  half = float(scipy_stats.t.ppf(0.5 + confidence / 2, df)) * se
+  p = float(2 * scipy_stats.t.sf(abs(est) / se, df))
+  return {'diff': est, 'lo': est - half, 'hi': est + half, 'p': p, 'df': df}
+
+
 def pooled_std(x: Sequence[float], y: Sequence[float]) -> float:
   """Pooled standard deviation sqrt(((n_x-1) s_x^2 + (n_y-1) s_y^2) / df).
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from experiment import layout
 from results import measures as measures_lib
+from results import stats
 from results import tables
 from results import trimming
 
@@ -419,8 +420,8 @@ def _continuum_section(loaded: Dict[str, Loaded]) -> List[str]:
   lines += ['', 'Holm here is within each stiffness (one pair). Force beats none with '
             'p < 0.05 at stiffness ' + (', '.join(sig) if sig else 'none of them') + '.']
   if len(points) >= 3:
-    from scipy import stats  # pylint: disable=g-import-not-at-top
-    rho = stats.spearmanr([k for k, _ in points], [c.rad_s for _, c in points])
+    from scipy import stats as scipy_stats  # pylint: disable=g-import-not-at-top
+    rho = scipy_stats.spearmanr([k for k, _ in points], [c.rad_s for _, c in points])
     lines.append(f'Across the {len(points)} stiffnesses the force effect '
                  f'{"rises" if rho.statistic >= 0 else "falls"} with stiffness in rank '
                  f'order as Spearman ρ = {rho.statistic:+.2f} (over {len(points)} '
@@ -463,16 +464,8 @@ def effect_difference(c1: measures_lib.Condition, c2: measures_lib.Condition,
   A contrast of four independent group means with Welch's standard error and
   Welch–Satterthwaite degrees of freedom; differences in return units.
   """
-  groups = [(c1.values[measure][a], 1.0), (c1.values[measure][b], -1.0),
-            (c2.values[measure][a], -1.0), (c2.values[measure][b], 1.0)]
-  est = sum(w * float(x.mean()) for x, w in groups)
-  parts = [float(x.var(ddof=1)) / x.size for x, _ in groups]
-  se = math.sqrt(sum(parts))
-  df = sum(parts) ** 2 / sum(v * v / (x.size - 1) for v, (x, _) in zip(parts, groups))
-  from scipy import stats  # pylint: disable=g-import-not-at-top
-  half = float(stats.t.ppf(0.975, df)) * se
-  p = float(2 * stats.t.sf(abs(est) / se, df)) if se > 0 else float('nan')
-  return {'diff': est, 'lo': est - half, 'hi': est + half, 'p': p, 'df': df}
+  v1, v2 = c1.values[measure], c2.values[measure]
+  return stats.welch_contrast([v1[a], v1[b], v2[a], v2[b]], [1.0, -1.0, -1.0, 1.0])
 
 
 def _preset_section(loaded: Dict[str, Loaded]) -> List[str]:

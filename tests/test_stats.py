@@ -243,3 +243,11 @@ def test_benchmark_non_inferiority_verdict_by_hand():
   # A solved task: every seed of both learners at 1000 -> an exact zero difference.
   solved = ppo_vs_sb3.compare([1000.0] * 3, [1000.0] * 3)
   assert (solved['lo'], solved['hi'], solved['verdict']) == (0.0, 0.0, 'non-inferior')
+
+
+def test_welch_contrast_of_two_is_welchs_interval_and_test():
+  """welch_contrast with weights (1, -1) is Welch's interval and t-test."""
+  x, y = [1.0, 3.0, 4.0, 8.0], [2.0, 2.5, 2.0, 3.0, 2.5]
+  c = stats.welch_contrast([x, y], [1.0, -1.0])
+  assert (c['lo'], c['hi']) == pytest.approx(stats.welch_ci(x, y), rel=1e-12)
+  assert c['p'] == pytest.approx(stats.welch_t(x, y)[1], rel=1e-9)
