@@ -26,7 +26,7 @@ from absl import logging
 if 'DISPLAY' not in os.environ:
   os.environ.setdefault('MUJOCO_GL', 'egl')
 
-from agents import ppo  # pylint: disable=g-import-not-at-top,wrong-import-position
+from agents import config as ppo_config  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 _DOMAIN = flags.DEFINE_string(
     'domain', 'hand', "'hand', or any dm_control.suite domain (then --sensing=none).")
@@ -47,7 +47,7 @@ _TOTAL_STEPS = flags.DEFINE_float(
     'Training samples per run (e.g. 1e5). Default per task: roll and roll_damped 1e5, '
     'roll_spring 1e6, suite tasks 1e5.')
 _SEED = flags.DEFINE_integer('seed', 0, 'Base seed; run seeds derive from it.')
-_PRESET = flags.DEFINE_enum('preset', 'paper', ppo.PRESETS, 'PPO hyperparameter preset.')
+_PRESET = flags.DEFINE_enum('preset', 'paper', ppo_config.PRESETS, 'PPO hyperparameter preset.')
 _RESULTS_DIR = flags.DEFINE_string(
     'results_dir', None,
     'Output directory. Default results/<domain>-<tasks>-seed<seed>, so that the same '

@@ -1,10 +1,12 @@
 """A hand-written PyTorch PPO for any ``dm_env`` environment, batched over seeds.
 
 The file reads top to bottom like CleanRL's ``ppo_continuous_action.py``: the
-config, the dm_env boundary, the networks, the observation normaliser, GAE, the
-training loop (rollout, advantages, update), the trained ``Agent`` and
-save/load. Every choice, with its stable-baselines source line, is in
-``docs/ppo.md``.
+networks, the observation normaliser, GAE, the training loop (rollout,
+advantages, update), the trained ``Agent`` and save/load. The config
+(``PPOConfig`` and its presets, ``agents/config.py``) and the dm_env boundary
+(observation keys, flattening, spec checks, ``agents/envspec.py``) are torch-free
+modules, re-exported here, so that the experiment driver never imports torch. Every choice, with its stable-baselines source line,
+is in ``docs/ppo.md``.
 
 Presets
     ``paper`` is stable-baselines (v2) PPO1 with
@@ -50,285 +52,19 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import warnings
 
-import dm_env
-from dm_env import specs
 import numpy as np
 import torch
 
 from agents import atomic
-
-# --------------------------------------------------------------------------------------
-# Config
-# --------------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class PPOConfig:
-  """PPO hyperparameters; the defaults are stable-baselines PPO1's (``paper``)."""
-
-  gamma: float = 0.99  # discount factor
-  gae_lambda: float = 0.95  # GAE lambda
-  steps_per_batch: int = 256  # env steps per member between updates (PPO1: timesteps_per_actorbatch)
-  epochs: int = 4  # optimisation epochs over each batch (PPO1: optim_epochs)
-  minibatch_size: int = 64  # samples per minibatch; the remainder of a batch is dropped, as in PPO1
-  learning_rate: float = 1e-3  # Adam step size at the start (PPO1: optim_stepsize)
-  adam_eps: float = 1e-5  # Adam epsilon (PPO1: adam_epsilon), inside the bias correction as MpiAdam
-  anneal_lr: bool = True  # learning rate x max(1 - steps_done / total_steps, 0)  (PPO1 schedule='linear')
-  clip_range: float = 0.2  # PPO clip epsilon at the start (PPO1: clip_param)
-  anneal_clip: bool = True  # clip range annealed like the learning rate (PPO1 does)
-  entropy_coef: float = 0.01  # entropy bonus coefficient (PPO1: entcoeff)
-  value_coef: float = 1.0  # coefficient of mean((V - R)^2); PPO1 uses 1 (no 1/2 factor)
-  max_grad_norm: Optional[float] = None  # per-member global grad-norm clip; None = off (PPO1)
-  hidden_sizes: Tuple[int, ...] = (64, 64)  # tanh hidden layers of each of the two MLPs
-  hidden_init_gain: float = math.sqrt(2.0)  # orthogonal gain of hidden layers (MlpPolicy: sqrt 2)
-  policy_init_gain: float = 0.01  # orthogonal gain of the policy mean head (MlpPolicy: 0.01)
-  value_init_gain: float = 1.0  # orthogonal gain of the value head (MlpPolicy: 1.0)
-  log_std_init: float = 0.0  # initial state-independent log-std (MlpPolicy: 0)
-  # Departures from PPO1; the defaults are PPO1's behaviour.
-  advantage_norm: str = 'batch'  # 'batch' (PPO1), 'minibatch' (SB3, CleanRL) or 'none'
-  advantage_eps: float = 0.0  # added to the advantage std (PPO1: 0; SB3 and CleanRL 1e-8)
-  action_map: str = 'clip'  # 'clip': sample in the env's units, clip to bounds (PPO1);
-  #                           'affine': sample in [-1, 1], clip, map affinely onto the bounds
-  bootstrap_time_limit: bool = False  # LAST with discount > 0 bootstraps V(final obs) (PPO1: no)
-  normalize_observations: bool = False  # running mean/std filter as SB3's VecNormalize (PPO1: none)
-  obs_clip: float = 10.0  # normalised observations clipped to [-obs_clip, obs_clip] (VecNormalize)
-  stale_first_action: bool = True  # first action of a batch from the pre-update policy (PPO1)
-
-  def __post_init__(self):
-    def check(cond, msg):
-      if not cond:
-        raise ValueError(f'PPOConfig: {msg}')
-    check(0.0 <= self.gamma <= 1.0, f'gamma must be in [0, 1], got {self.gamma}')
-    check(0.0 <= self.gae_lambda <= 1.0, f'gae_lambda must be in [0, 1], got {self.gae_lambda}')
-    check(self.steps_per_batch >= 1, f'steps_per_batch must be >= 1, got {self.steps_per_batch}')
-    check(1 <= self.minibatch_size <= self.steps_per_batch,
-          f'minibatch_size must be in [1, steps_per_batch={self.steps_per_batch}], '
-          f'got {self.minibatch_size}')
-    check(self.epochs >= 1, f'epochs must be >= 1, got {self.epochs}')
-    check(self.learning_rate > 0, f'learning_rate must be > 0, got {self.learning_rate}')
-    check(self.clip_range > 0, f'clip_range must be > 0, got {self.clip_range}')
-    check(self.advantage_norm in _ADV_NORMS,
-          f'advantage_norm must be one of {_ADV_NORMS}, got {self.advantage_norm!r}')
-    check(self.advantage_eps >= 0, f'advantage_eps must be >= 0, got {self.advantage_eps}')
-    check(self.action_map in _ACTION_MAPS,
-          f'action_map must be one of {_ACTION_MAPS}, got {self.action_map!r}')
-    check(self.obs_clip > 0, f'obs_clip must be > 0, got {self.obs_clip}')
-    check(len(self.hidden_sizes) >= 1 and all(h >= 1 for h in self.hidden_sizes),
-          f'hidden_sizes must be positive ints, got {self.hidden_sizes}')
-    check(self.max_grad_norm is None or self.max_grad_norm > 0,
-          f'max_grad_norm must be None or > 0, got {self.max_grad_norm}')
-
-  @classmethod
-  def paper(cls) -> 'PPOConfig':
-    """stable-baselines PPO1 with its common MlpPolicy, all defaults (the paper's learner)."""
-    return cls()
-
-  @classmethod
-  def modern(cls) -> 'PPOConfig':
-    """PPO1's hyperparameters with the departures of SB3 / CleanRL (docs/ppo.md).
-
-    The Gaussian in [-1, 1] mapped affinely onto the bounds, time-limit ends
-    bootstrapped, advantages standardised per minibatch with epsilon 1e-8, and
-    every action drawn by the policy of its own batch. Observation normalisation
-    (``normalize_observations``) is left off: on the learner benchmark it made
-    cartpole/balance bimodal, in ours and in SB3's ``VecNormalize`` alike.
-    """
-    return dataclasses.replace(
-        cls(), advantage_norm='minibatch', advantage_eps=1e-8, action_map='affine',
-        bootstrap_time_limit=True, normalize_observations=False, stale_first_action=False)
-
-  @classmethod
-  def preset(cls, name: str) -> 'PPOConfig':
-    """Returns the named preset.
-
-    Args:
-      name: one of ``PRESETS``.
-
-    Returns:
-      The PPOConfig of that preset.
-
-    Raises:
-      ValueError: unknown name (the message lists the valid ones).
-    """
-    if name not in PRESETS:
-      raise ValueError(f'Unknown PPO preset {name!r}; valid presets: {", ".join(PRESETS)}')
-    return getattr(cls, name)()
-
-  def to_dict(self) -> Dict[str, Any]:
-    """The config as a plain dict (JSON-friendly; tuples become lists)."""
-    d = dataclasses.asdict(self)
-    d['hidden_sizes'] = list(self.hidden_sizes)
-    return d
-
-  @classmethod
-  def from_dict(cls, d: Dict[str, Any]) -> 'PPOConfig':
-    """Inverse of ``to_dict``.
-
-    Raises:
-      ValueError: unknown field names.
-    """
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-      raise ValueError(f'Unknown PPOConfig fields {sorted(unknown)}; valid: {sorted(names)}')
-    d = dict(d)
-    if 'hidden_sizes' in d:
-      d['hidden_sizes'] = tuple(d['hidden_sizes'])
-    return cls(**d)
-
-
-_ADV_NORMS = ('batch', 'minibatch', 'none')
-_ACTION_MAPS = ('clip', 'affine')
-PRESETS = ('paper', 'modern')
-
-# --------------------------------------------------------------------------------------
-# The dm_env boundary
-# --------------------------------------------------------------------------------------
-
-KeyPath = Union[str, Tuple[str, ...]]
-
-
-def observation_keys(observation_spec) -> Tuple[KeyPath, ...]:
-  """The key paths of an observation spec, in spec order (nested dicts recursively).
-
-  Args:
-    observation_spec: a dict (possibly nested) of ``specs.Array``, or one Array.
-
-  Returns:
-    A tuple of keys: a str for a top-level key, a tuple of str for a nested one;
-    ``()`` (the empty tuple, one entry) for a bare-array spec.
-
-  Raises:
-    TypeError: a leaf is not a ``specs.Array``.
-  """
-  if isinstance(observation_spec, specs.Array):
-    return ((),)
-  out = []
-
-  def walk(spec, prefix):
-    for k, v in spec.items():
-      path = prefix + (k,)
-      if isinstance(v, dict):
-        walk(v, path)
-      elif isinstance(v, specs.Array):
-        out.append(path[0] if len(path) == 1 else path)
-      else:
-        raise TypeError(f'observation spec entry {path} is {type(v).__name__}, '
-                        'expected a dm_env.specs.Array or a dict of them')
-  if not isinstance(observation_spec, dict):
-    raise TypeError('observation_spec must be a dict of dm_env.specs.Array or one Array, '
-                    f'got {type(observation_spec).__name__}')
-  walk(observation_spec, ())
-  return tuple(out)
-
-
-def _get(obs, key: KeyPath):
-  if isinstance(key, str):
-    return obs[key]
-  for k in key:
-    obs = obs[k]
-  return obs
-
-
-_TOP_LEVEL = {}  # key tuple -> whether every key is a top-level str key (a few entries)
-
-
-def _all_top_level(keys) -> bool:
-  """Whether every key path is a str (a flat dict); memoised per key tuple."""
-  try:
-    return _TOP_LEVEL[keys]
-  except KeyError:
-    flat = all(isinstance(k, str) for k in keys)
-    if len(_TOP_LEVEL) < 256:
-      _TOP_LEVEL[keys] = flat
-    return flat
-  except TypeError:  # an unhashable sequence of keys (a list)
-    return all(isinstance(k, str) for k in keys)
-
-
-def flatten_observation(obs, keys: Sequence[KeyPath], out: Optional[np.ndarray] = None
-                        ) -> np.ndarray:
-  """Flattens an observation dict into one float32 vector in the order of ``keys``.
-
-  Args:
-    obs: a TimeStep's observation (a possibly nested dict of arrays, or an array).
-    keys: the key paths from ``observation_keys(env.observation_spec())``.
-    out: optional preallocated float32 vector of the right size to write into.
-
-  Returns:
-    A 1-D float32 array: each entry raveled (scalars become length 1), concatenated.
-
-  Raises:
-    KeyError: a key is missing from ``obs``.
-    ValueError: ``out`` has the wrong size.
-  """
-  if _all_top_level(keys):  # a flat dict: concatenate converts each entry itself
-    arrays = [obs[k] for k in keys]
-  else:
-    arrays = [np.asarray(obs if k == () else _get(obs, k)) for k in keys]
-  if out is None:
-    return np.concatenate(arrays, axis=None, dtype=np.float32)
-  return np.concatenate(arrays, axis=None, out=out, casting='same_kind')
-
-
-def _observation_signature(observation_spec) -> List[Tuple[str, List[int]]]:
-  keys = observation_keys(observation_spec)
-  sig = []
-  for k in keys:
-    spec = observation_spec if k == () else _get(observation_spec, k)
-    name = k if isinstance(k, str) else '/'.join(k)
-    sig.append((name, [int(s) for s in spec.shape]))
-  return sig
-
-
-def _action_signature(action_spec) -> Dict[str, Any]:
-  shape = tuple(int(s) for s in action_spec.shape)
-  return dict(shape=list(shape),
-              minimum=np.broadcast_to(action_spec.minimum, shape).astype(np.float64).ravel().tolist(),
-              maximum=np.broadcast_to(action_spec.maximum, shape).astype(np.float64).ravel().tolist(),
-              dtype=np.dtype(action_spec.dtype).name)
-
-
-_MAX_ABS_BOUND = 1e6  # bounds beyond this are "effectively unbounded" (MuJoCo's 1e10 default)
-
-
-def _check_env(env) -> Tuple[Tuple[KeyPath, ...], Dict[str, Any]]:
-  """Validates one env; returns its observation keys and action signature."""
-  if not isinstance(env, dm_env.Environment):
-    raise TypeError(f'expected a dm_env.Environment, got {type(env).__name__}')
-  spec = env.action_spec()
-  if not isinstance(spec, specs.BoundedArray):
-    raise ValueError(f'action spec must be a dm_env.specs.BoundedArray (bounded continuous '
-                     f'actions), got {type(spec).__name__}')
-  if not np.issubdtype(np.dtype(spec.dtype), np.floating):
-    raise ValueError(f'action spec dtype must be floating point (continuous actions), got '
-                     f'{np.dtype(spec.dtype).name}: discrete actions are not supported')
-  lo = np.broadcast_to(spec.minimum, spec.shape).astype(np.float64)
-  hi = np.broadcast_to(spec.maximum, spec.shape).astype(np.float64)
-  if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-    raise ValueError('action spec bounds must be finite (got minimum '
-                     f'{lo.tolist()}, maximum {hi.tolist()})')
-  if np.any(np.abs(lo) > _MAX_ABS_BOUND) or np.any(np.abs(hi) > _MAX_ABS_BOUND):
-    raise ValueError(f'action spec bounds exceed {_MAX_ABS_BOUND:g} in magnitude: effectively '
-                     'unbounded (a MuJoCo actuator without ctrllimited/ctrlrange?)')
-  if np.any(hi <= lo):
-    raise ValueError(f'action spec needs maximum > minimum everywhere, got {lo.tolist()} .. '
-                     f'{hi.tolist()}')
-  if int(np.prod(spec.shape)) < 1:
-    raise ValueError('action spec has no elements')
-  return observation_keys(env.observation_spec()), _action_signature(spec)
-
-
-def _spec_differences(a_obs, a_act, b_obs, b_act) -> List[str]:
-  diffs = []
-  if [tuple(x) for x in a_obs] != [tuple(x) for x in b_obs]:
-    diffs.append(f'observation spec (key, shape) {[tuple(x) for x in a_obs]} != '
-                 f'{[tuple(x) for x in b_obs]}')
-  for field in ('shape', 'minimum', 'maximum'):
-    if list(a_act[field]) != list(b_act[field]):
-      diffs.append(f'action spec {field} {a_act[field]} != {b_act[field]}')
-  return diffs
-
+# Re-exported (ppo.PPOConfig, ppo.flatten_observation, ...): torch-free modules.
+from agents.config import PPOConfig
+from agents.config import PRESETS
+from agents.envspec import KeyPath  # pylint: disable=unused-import
+from agents.envspec import _check_env  # pylint: disable=unused-import
+from agents.envspec import _observation_signature
+from agents.envspec import _spec_differences
+from agents.envspec import flatten_observation
+from agents.envspec import observation_keys
 
 # --------------------------------------------------------------------------------------
 # Networks: flat per-member parameter rows, layers are (N, in, out) views

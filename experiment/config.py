@@ -373,7 +373,7 @@ def make_config(domain: str = HAND_DOMAIN,
                   f'{total_steps!r}.')
   if not _is_int(seed) or seed < 0:
     errors.append(f'--seed must be an integer >= 0, got {seed!r}.')
-  from agents import ppo  # pylint: disable=g-import-not-at-top
+  from agents import config as ppo  # pylint: disable=g-import-not-at-top  (torch-free)
   cfg_dict = None
   if preset not in ppo.PRESETS:
     errors.append(f'Unknown --preset {preset!r}; valid presets: {", ".join(ppo.PRESETS)}.')

@@ -81,14 +81,13 @@ def check_condition(domain: str, task: str, task_kwargs: Mapping[str, Any],
     SweepError: the env cannot be built, or the learner refuses it (e.g. an
       unbounded action spec); one line.
   """
-  from agents import ppo  # pylint: disable=g-import-not-at-top
+  from agents import envspec  # pylint: disable=g-import-not-at-top  (no torch)
   try:
     env = make_env(domain, task, task_kwargs, sensing, 0)
   except (ValueError, TypeError, KeyError) as e:
     raise SweepError(f'Cannot build {condition}/{sensing}: {e}') from e
-  check = getattr(ppo, 'check_env', None) or ppo._check_env  # pylint: disable=protected-access
   try:
-    check(env)
+    envspec._check_env(env)  # pylint: disable=protected-access
   except (ValueError, TypeError) as e:
     raise SweepError(f'--domain={domain} --task={task}: the PPO cannot use this env: '
                      f'{e}.') from e

@@ -1,0 +1,156 @@
+"""The dm_env boundary of the learner: observation keys, flattening, spec checks.
+
+Free of torch (numpy and dm_env only), so that the experiment driver can check
+that an environment suits the learner before any work starts without importing
+torch; ``agents.ppo`` re-exports these names.
+"""
+
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
+
+import dm_env
+from dm_env import specs
+import numpy as np
+
+KeyPath = Union[str, Tuple[str, ...]]
+
+
+def observation_keys(observation_spec) -> Tuple[KeyPath, ...]:
+  """The key paths of an observation spec, in spec order (nested dicts recursively).
+
+  Args:
+    observation_spec: a dict (possibly nested) of ``specs.Array``, or one Array.
+
+  Returns:
+    A tuple of keys: a str for a top-level key, a tuple of str for a nested one;
+    ``()`` (the empty tuple, one entry) for a bare-array spec.
+
+  Raises:
+    TypeError: a leaf is not a ``specs.Array``.
+  """
+  if isinstance(observation_spec, specs.Array):
+    return ((),)
+  out = []
+
+  def walk(spec, prefix):
+    for k, v in spec.items():
+      path = prefix + (k,)
+      if isinstance(v, dict):
+        walk(v, path)
+      elif isinstance(v, specs.Array):
+        out.append(path[0] if len(path) == 1 else path)
+      else:
+        raise TypeError(f'observation spec entry {path} is {type(v).__name__}, '
+                        'expected a dm_env.specs.Array or a dict of them')
+  if not isinstance(observation_spec, dict):
+    raise TypeError('observation_spec must be a dict of dm_env.specs.Array or one Array, '
+                    f'got {type(observation_spec).__name__}')
+  walk(observation_spec, ())
+  return tuple(out)
+
+
+def _get(obs, key: KeyPath):
+  if isinstance(key, str):
+    return obs[key]
+  for k in key:
+    obs = obs[k]
+  return obs
+
+
+_TOP_LEVEL = {}  # key tuple -> whether every key is a top-level str key (a few entries)
+
+
+def _all_top_level(keys) -> bool:
+  """Whether every key path is a str (a flat dict); memoised per key tuple."""
+  try:
+    return _TOP_LEVEL[keys]
+  except KeyError:
+    flat = all(isinstance(k, str) for k in keys)
+    if len(_TOP_LEVEL) < 256:
+      _TOP_LEVEL[keys] = flat
+    return flat
+  except TypeError:  # an unhashable sequence of keys (a list)
+    return all(isinstance(k, str) for k in keys)
+
+
+def flatten_observation(obs, keys: Sequence[KeyPath], out: Optional[np.ndarray] = None
+                        ) -> np.ndarray:
+  """Flattens an observation dict into one float32 vector in the order of ``keys``.
+
+  Args:
+    obs: a TimeStep's observation (a possibly nested dict of arrays, or an array).
+    keys: the key paths from ``observation_keys(env.observation_spec())``.
+    out: optional preallocated float32 vector of the right size to write into.
+
+  Returns:
+    A 1-D float32 array: each entry raveled (scalars become length 1), concatenated.
+
+  Raises:
+    KeyError: a key is missing from ``obs``.
+    ValueError: ``out`` has the wrong size.
+  """
+  if _all_top_level(keys):  # a flat dict: concatenate converts each entry itself
+    arrays = [obs[k] for k in keys]
+  else:
+    arrays = [np.asarray(obs if k == () else _get(obs, k)) for k in keys]
+  if out is None:
+    return np.concatenate(arrays, axis=None, dtype=np.float32)
+  return np.concatenate(arrays, axis=None, out=out, casting='same_kind')
+
+
+def _observation_signature(observation_spec) -> List[Tuple[str, List[int]]]:
+  keys = observation_keys(observation_spec)
+  sig = []
+  for k in keys:
+    spec = observation_spec if k == () else _get(observation_spec, k)
+    name = k if isinstance(k, str) else '/'.join(k)
+    sig.append((name, [int(s) for s in spec.shape]))
+  return sig
+
+
+def _action_signature(action_spec) -> Dict[str, Any]:
+  shape = tuple(int(s) for s in action_spec.shape)
+  return dict(shape=list(shape),
+              minimum=np.broadcast_to(action_spec.minimum, shape).astype(np.float64).ravel().tolist(),
+              maximum=np.broadcast_to(action_spec.maximum, shape).astype(np.float64).ravel().tolist(),
+              dtype=np.dtype(action_spec.dtype).name)
+
+
+_MAX_ABS_BOUND = 1e6  # bounds beyond this are "effectively unbounded" (MuJoCo's 1e10 default)
+
+
+def _check_env(env) -> Tuple[Tuple[KeyPath, ...], Dict[str, Any]]:
+  """Validates one env; returns its observation keys and action signature."""
+  if not isinstance(env, dm_env.Environment):
+    raise TypeError(f'expected a dm_env.Environment, got {type(env).__name__}')
+  spec = env.action_spec()
+  if not isinstance(spec, specs.BoundedArray):
+    raise ValueError(f'action spec must be a dm_env.specs.BoundedArray (bounded continuous '
+                     f'actions), got {type(spec).__name__}')
+  if not np.issubdtype(np.dtype(spec.dtype), np.floating):
+    raise ValueError(f'action spec dtype must be floating point (continuous actions), got '
+                     f'{np.dtype(spec.dtype).name}: discrete actions are not supported')
+  lo = np.broadcast_to(spec.minimum, spec.shape).astype(np.float64)
+  hi = np.broadcast_to(spec.maximum, spec.shape).astype(np.float64)
+  if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+    raise ValueError('action spec bounds must be finite (got minimum '
+                     f'{lo.tolist()}, maximum {hi.tolist()})')
+  if np.any(np.abs(lo) > _MAX_ABS_BOUND) or np.any(np.abs(hi) > _MAX_ABS_BOUND):
+    raise ValueError(f'action spec bounds exceed {_MAX_ABS_BOUND:g} in magnitude: effectively '
+                     'unbounded (a MuJoCo actuator without ctrllimited/ctrlrange?)')
+  if np.any(hi <= lo):
+    raise ValueError(f'action spec needs maximum > minimum everywhere, got {lo.tolist()} .. '
+                     f'{hi.tolist()}')
+  if int(np.prod(spec.shape)) < 1:
+    raise ValueError('action spec has no elements')
+  return observation_keys(env.observation_spec()), _action_signature(spec)
+
+
+def _spec_differences(a_obs, a_act, b_obs, b_act) -> List[str]:
+  diffs = []
+  if [tuple(x) for x in a_obs] != [tuple(x) for x in b_obs]:
+    diffs.append(f'observation spec (key, shape) {[tuple(x) for x in a_obs]} != '
+                 f'{[tuple(x) for x in b_obs]}')
+  for field in ('shape', 'minimum', 'maximum'):
+    if list(a_act[field]) != list(b_act[field]):
+      diffs.append(f'action spec {field} {a_act[field]} != {b_act[field]}')
+  return diffs
