@@ -46,12 +46,19 @@ How each `composer.Environment` argument is honoured on the fast path:
   RK4 integrator with `legacy_step`: Composer's own loop.
 
 Composer compiles the model in `__init__` and again at the first `reset`. The
-second compile (about 0.7 s with the muscle length ranges) is skipped only when
+second compile (about 0.25 s with the muscle length ranges) is skipped only when
 it cannot change the results: no `initialize_episode_mjcf` hooks, the MJCF is
 unchanged since `__init__`, and the first compile drew no random numbers. The
 one difference then: `env.physics` stays the same object, so handles taken
 before the first reset stay valid (and edits made through them before the
 first reset are kept, where Composer would compile them away).
+
+Within a process, a model compiles once: every compile of the same MJCF (the
+same XML and assets) after the first gets a copy of the first one's compiled
+`MjModel` (MuJoCo's compile is a deterministic function of them; tested bit for
+bit against a fresh compile), so the N envs of a batched training pay for one
+compile. Not with `fast_step=False`, nor in pymjcf's debug or XML-logging modes
+(those need Composer's own compile).
 
 The fast path reads private state of `composer.Environment` and its hooks, so
 it is enabled only on the dm-control versions in `TESTED_DM_CONTROL`; on
@@ -59,11 +66,16 @@ another version building the environment raises `RuntimeError` unless
 `fast_step=False`, which is Composer's own loop and needs nothing private.
 """
 
+import collections
 import importlib.metadata
 import inspect
 
 from absl import logging
 from dm_control import composer
+from dm_control import mjcf
+from dm_control.mjcf import debugging
+from dm_control.mjcf import physics as mjcf_physics
+from dm_control.mujoco import wrapper
 from dm_control.composer import variation
 from dm_control.composer.observation import observable as observable_lib
 from dm_control.rl import control
@@ -118,14 +130,16 @@ class HandEnvironment(composer.Environment):
     if not isinstance(random_state, np.random.RandomState):
       arguments['random_state'] = np.random.RandomState(random_state)
     rng_before = _rng_fingerprint(arguments['random_state'])
+    self._fast_step = fast_step  # read by _recompile_physics during __init__
+    self._compiled_xml = None
     super().__init__(**arguments)
-    self._fast_step = fast_step
     self._recompiled = False
     self._plan = None
     self._fallback_reason = 'not reset yet'
     if fast_step:
       _check_private_state(self)
-      self._xml_at_init = task.root_entity.mjcf_model.to_xml_string()
+      self._xml_at_init = (self._compiled_xml
+                           or task.root_entity.mjcf_model.to_xml_string())
       self._compile_drew_random = (
           _rng_fingerprint(self._random_state) != rng_before)
 
@@ -200,6 +214,23 @@ class HandEnvironment(composer.Environment):
     if hook_name in ('before_substep', 'after_substep'):
       self._plan = None
       self._fallback_reason = f'an extra {hook_name} hook'
+
+  def _recompile_physics(self):
+    """Composer's `_recompile_physics`, the compile reused within the process."""
+    mjcf_model = self._task.root_entity.mjcf_model
+    if (not self._fast_step or debugging.debug_mode()
+        or getattr(mjcf_physics, '_pymjcf_log_xml', lambda: True)()):
+      self._compiled_xml = None
+      return super()._recompile_physics()
+    physics = getattr(self, '_physics', None)
+    if physics:
+      physics.free()
+    xml = mjcf_model.to_xml_string()
+    self._physics = mjcf.Physics.from_model(
+        _compiled_model(xml, mjcf_model.get_assets()).copy())
+    self._physics.legacy_step = self._legacy_step
+    self._compiled_xml = xml
+    return None
 
   def reset(self):
     if self._fast_step and self._second_compile_is_redundant():
@@ -319,6 +350,27 @@ class HandEnvironment(composer.Environment):
                  is composer.Task.initialize_episode_mjcf)
             and (self._task.root_entity.mjcf_model.to_xml_string()
                  == self._xml_at_init))
+
+
+# (XML, assets) -> the `wrapper.MjModel` compiled from them, most recent last.
+_COMPILED = collections.OrderedDict()
+_COMPILED_KEPT = 4
+
+
+def _compiled_model(xml, assets):
+  """The model compiled from `xml` and `assets`, compiled once per process.
+
+  Callers get the cached model itself and must copy it; the cache keeps the
+  `_COMPILED_KEPT` most recently used models.
+  """
+  key = (xml, tuple(sorted(assets.items())))
+  model = _COMPILED.pop(key, None)
+  if model is None:
+    model = wrapper.MjModel.from_xml_string(xml, assets=assets)
+  _COMPILED[key] = model
+  while len(_COMPILED) > _COMPILED_KEPT:
+    _COMPILED.popitem(last=False)
+  return model
 
 
 class _Plan:

@@ -12,6 +12,7 @@ path check that it was taken, so that a silent fallback cannot make them pass.
 import logging
 
 from dm_control import composer
+from dm_control import mjcf
 from dm_control.composer.variation import distributions
 from dm_control.composer.variation import noises
 from dm_control.rl import control
@@ -307,6 +308,27 @@ def test_first_compile_reused_only_when_redundant():
   env.reset()
   assert env.physics.data.ptr is not data
   assert env.physics.timestep() == 0.001
+
+
+@pytest.mark.parametrize('task,sensing', [('roll', 'force'), ('roll_spring', 'touch')])
+def test_compile_reused_within_the_process_is_a_fresh_compile(task, sensing):
+  kwargs = {'sensing': sensing, 'random': 0}
+  first = hand_suite.load('hand', task, task_kwargs=kwargs)
+  edited = first.physics.model.ptr
+  edited.opt.timestep *= 2  # a copy per env: this must not reach later builds
+  mjcf_model = first.task.root_entity.mjcf_model
+  key = (mjcf_model.to_xml_string(), tuple(sorted(mjcf_model.get_assets().items())))
+  cached = environment._COMPILED[key]  # pylint: disable=protected-access
+  second = hand_suite.load('hand', task, task_kwargs=kwargs)
+  assert environment._COMPILED[key] is cached  # pylint: disable=protected-access
+  assert second.physics.model.ptr is not cached.ptr
+  # Composer's own compile of the same MJCF, from scratch.
+  fresh = mjcf.Physics.from_mjcf_model(second.task.root_entity.mjcf_model)
+  assert second.physics.model.to_bytes() == fresh.model.to_bytes()
+  assert second.physics.timestep() == first.physics.timestep() / 2
+  _, slow = _load_pair(task, sensing)
+  actions = _actions(3, 300)
+  _assert_same(second, slow, _run(second, actions), _run(slow, actions))
 
 
 def test_untested_dm_control_fails_loudly(monkeypatch):
