@@ -421,9 +421,8 @@ def _number(value):
           and not isinstance(value, bool) and bool(np.isfinite(value)))
 
 
-# The ufuncs behind ndarray.sum and ndarray.clip (numpy's `_methods` calls exactly
-# these for a float array), called directly: the per-step check costs a few µs less.
-_SUM = np.add.reduce
+# The ufunc behind ndarray.clip (numpy's `_methods` calls exactly this for a float
+# array), called directly: the per-step check costs a few µs less.
 # np.clip (the public wrapper of the same ufunc, so the same results) where
 # numpy's private module layout is not the expected one.
 _CLIP = getattr(getattr(getattr(np, '_core', None), 'umath', None), 'clip', np.clip)  # pylint: disable=protected-access
@@ -442,8 +441,9 @@ def _check_action(action, size, out=None):
   if action.shape != (size,):
     raise ValueError(f'action must have shape ({size},) (one activation per '
                      f'muscle), got shape {action.shape}')
-  # The sum is finite when every entry is (short of |sum| > 1.8e308); only then
-  # is the per-entry check needed.
-  if not math.isfinite(_SUM(action)) and not np.isfinite(action).all():
+  # The sum of squares (one BLAS dot, the cheapest reduction here) is finite when
+  # every entry is, short of an overflow (|entry| > 1e154, where numpy warns of
+  # it); only otherwise is the per-entry check needed.
+  if not math.isfinite(action.dot(action)) and not np.isfinite(action).all():
     raise ValueError(f'action contains NaN or inf: {action}')
   return _CLIP(action, 0.0, 1.0, out=out)

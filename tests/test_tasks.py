@@ -556,6 +556,16 @@ def test_out_of_bounds_action_is_clipped(fast_step):
   # A plain list is accepted like an array.
   _reset(env, 4)
   _assert_same_timesteps([env.step(list(clipped))], [ts_in])
+  # Entries so large that the finiteness check's sum of squares overflows are
+  # finite all the same: clipped, not refused.
+  huge = clipped.copy()
+  huge[[0, 6]] = 1e200, 1.7e308
+  huge[1] = -1e300
+  _reset(env, 4)
+  with np.errstate(over='ignore'):  # numpy warns of the overflow
+    ts_huge = env.step(huge)
+  _assert_same_timesteps([ts_huge], [ts_in])
+  np.testing.assert_array_equal(env.physics.data.ctrl, clipped)
 
 
 @pytest.mark.parametrize('fast_step', [True, False], ids=['fast', 'composer'])
