@@ -159,7 +159,7 @@ def _write_json(path, obj):
 
 def run_all(a):
   os.makedirs(a.out_dir, exist_ok=True)
-  units = work_units(a.tasks, a.presets, a.learners, list(range(a.seeds)), a.group)
+  units = work_units(a.tasks, a.presets, a.learners, list(range(a.first_seed, a.seeds)), a.group)
   todo = []
   for u in units:
     path = _run_path(a.out_dir, *u)
@@ -257,7 +257,9 @@ def main():
   p.add_argument('--out_dir', default=DEFAULT_OUT_DIR,
                  help='one JSON per finished run (committed: the README quotes them)')
   p.add_argument('--steps', type=int, default=200_000)
-  p.add_argument('--seeds', type=int, default=10, help='seeds 0 .. seeds-1')
+  p.add_argument('--seeds', type=int, default=10, help='seeds first_seed .. seeds-1')
+  p.add_argument('--first_seed', type=int, default=0,
+                 help='to add seeds to a finished benchmark, or split one across machines')
   p.add_argument('--group', type=int, default=2, help='seeds per round (ours: one batch)')
   p.add_argument('--tasks', nargs='+', default=list(TASKS))
   p.add_argument('--presets', nargs='+', default=list(PRESETS), choices=PRESETS)
@@ -267,6 +269,8 @@ def main():
   for t in a.tasks:
     if t.count('/') != 1:
       p.error(f'--tasks entries are domain/task, got {t!r}')
+  if not 0 <= a.first_seed < a.seeds:
+    p.error(f'need 0 <= --first_seed < --seeds, got {a.first_seed} and {a.seeds}')
   if not a.report_only:
     run_all(a)
   report(a.out_dir)
