@@ -562,7 +562,7 @@ def table(r):
     _row(rows, 'raw physics, 2 processes vs 1', f"{scale['scaling']:.2f}x", '', '',
          f"this machine's own ceiling for the 2-worker scaling (no Python of ours timed); "
          f"wall {scale['one_sps']:,.0f} samples/s alone, {scale['two_sps']:,.0f}/s in 2 "
-         f"processes; steal {scale['steal']:.0%}")
+         f"processes; CPUs busy {scale['busy']:.0%}, steal {scale['steal']:.0%}")
   share = r.get('physics_share')
   if share:
     _row(rows, f"one group end to end in-process, {share['runs']} runs x {share['steps']:,}: "

@@ -335,13 +335,13 @@ def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
            'episode, redrawn each step), so it carries the extra input dimensions and '
            'their marginal statistics but no information about the current state. '
            'Holm adjusts across the four control pairs.', '']
-  with_nulls = [d for d, l in loaded.items() if _main_condition(l) is not None
-                and any(lv in _main_condition(l).values.get(MEASURE, {})
-                        for lv in measures_lib.NULL_OF)]
+  mains = {d: _main_condition(l) for d, l in loaded.items()}
+  with_nulls = [d for d, cond in mains.items() if cond is not None
+                and any(lv in cond.values.get(MEASURE, {}) for lv in measures_lib.NULL_OF)]
   if not with_nulls:
     return lines + ['Not run yet.', '']
   for directory in with_nulls:
-    cond = _main_condition(loaded[directory])
+    cond = mains[directory]
     lines += [f'`{directory}`:', '']
     for null, real in measures_lib.NULL_OF.items():
       effect = compare(cond, real, 'none')
