@@ -5,7 +5,15 @@ samples; the score of a run is the mean return of its last 10 training episodes.
 The report gives, per task and preset, each learner's mean with a 95% t interval,
 Welch's t-test p-value, the 95% Welch interval of (ours - SB3) and the
 non-inferiority verdict: ours is non-inferior if the lower bound of that interval
-is above -10% of SB3's mean.
+is above -10% of SB3's mean. Beside them: how many seeds of each learner failed
+(scored below half the best score of the cell), with Fisher's exact p, and how many
+seeds per learner 80% power to show non-inferiority would take at a true
+difference of 0.
+
+Tasks by default: cartpole/balance and cartpole/balance_sparse, the two on which
+both learners mostly converge within 2e5 samples (docs/ppo.md says why);
+cartpole/swingup (``--tasks cartpole/swingup``) is reported too where its run files
+are present.
 
 SB3 gets the preset's hyperparameters through ``benchmarks/gym_adapter.py``
 (which lists what SB3 cannot be made to do like PPO1). Our seeds of one task and
@@ -34,7 +42,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-TASKS = ('cartpole/balance', 'cartpole/swingup')
+TASKS = ('cartpole/balance', 'cartpole/balance_sparse')
 PRESETS = ('paper', 'modern')
 LEARNERS = ('ours', 'sb3')
 LAST = 10  # a run's score: mean return of its last LAST training episodes
@@ -223,6 +231,35 @@ def compare(ours, sb3):
               verdict=verdict)
 
 
+def seeds_for_power(ours, sb3, power=0.8):
+  """Seeds per learner for ``power`` to show non-inferiority at a true difference of 0.
+
+  The lower end of the two-sided 95% interval clears -10% of SB3's mean with the
+  probability of a two-sided Student t-test at alpha 0.05 detecting the margin,
+  at the two learners' pooled SD (`results.power.runs_for_power`). 2 when both
+  learners have no spread (a solved task).
+  """
+  from results import power as power_lib  # pylint: disable=g-import-not-at-top
+  a, b = np.asarray(ours, float), np.asarray(sb3, float)
+  if len(a) < 2 or len(b) < 2:
+    return float('nan')
+  sd = float(np.sqrt((a.var(ddof=1) + b.var(ddof=1)) / 2))
+  margin = 0.1 * abs(b.mean())
+  if sd == 0:
+    return 2.0
+  return power_lib.runs_for_power(margin / sd, power)[1]
+
+
+def failed_seeds(ours, sb3):
+  """(ours failed, SB3 failed, Fisher's exact p): seeds below half the cell's best score."""
+  from scipy import stats as scipy_stats  # pylint: disable=g-import-not-at-top
+  best = max(list(ours) + list(sb3))
+  fo = sum(x < 0.5 * best for x in ours)
+  fs = sum(x < 0.5 * best for x in sb3)
+  p = scipy_stats.fisher_exact([[fo, len(ours) - fo], [fs, len(sb3) - fs]])[1]
+  return fo, fs, float(p)
+
+
 def report(out_dir):
   scores = load_scores(out_dir)
   files = sorted(f for f in os.listdir(out_dir) if f.endswith('.json'))
@@ -236,8 +273,12 @@ def report(out_dir):
   print('versions: ' + ', '.join(f'{k} {v}' for k, v in info.get('versions', versions()).items()))
   print(f'samples per run: {info.get("steps")} (rounded up to whole 256-step batches); '
         f'score: mean return of the last {LAST} training episodes; 95% t intervals')
-  print(f'{"task":18s} {"preset":7s} {"ours (n)":>20s} {"SB3 (n)":>20s} {"Welch p":>8s} '
-        f'{"ours-SB3 95% CI":>20s}  verdict (margin -10% of SB3)')
+  print('failed: seeds scoring below half the best score of their task and preset, with '
+        "Fisher's exact p; seeds: per learner for 80% power to show non-inferiority at a "
+        'true difference of 0, at the pooled SD')
+  print(f'{"task":24s} {"preset":7s} {"ours (n)":>20s} {"SB3 (n)":>20s} {"Welch p":>8s} '
+        f'{"ours-SB3 95% CI":>20s}  {"verdict (margin -10% of SB3)":28s} '
+        f'{"failed (p)":>14s} {"seeds":>6s}')
   for task in sorted({k[0] for k in scores}):
     for preset in PRESETS:
       o = scores.get((task, preset, 'ours'), {})
@@ -247,9 +288,12 @@ def report(out_dir):
       om, oh = _mean_ci(list(o.values())) if o else (float('nan'),) * 2
       sm, sh = _mean_ci(list(s.values())) if s else (float('nan'),) * 2
       c = compare(list(o.values()), list(s.values()))
-      print(f'{task:18s} {preset:7s} {om:8.1f} +- {oh:5.1f} ({len(o):2d}) '
+      fo, fs, fp = failed_seeds(list(o.values()), list(s.values()))
+      print(f'{task:24s} {preset:7s} {om:8.1f} +- {oh:5.1f} ({len(o):2d}) '
             f'{sm:8.1f} +- {sh:5.1f} ({len(s):2d}) {c["p"]:8.3f} '
-            f'[{c["lo"]:7.1f}, {c["hi"]:7.1f}]  {c["verdict"]}')
+            f'[{c["lo"]:7.1f}, {c["hi"]:7.1f}]  {c["verdict"]:28s} '
+            f'{fo:>3d} / {fs:<3d}({fp:.2f}) '
+            f'{seeds_for_power(list(o.values()), list(s.values())):6.0f}')
 
 
 def main():

@@ -245,6 +245,20 @@ def test_benchmark_non_inferiority_verdict_by_hand():
   assert (solved['lo'], solved['hi'], solved['verdict']) == (0.0, 0.0, 'non-inferior')
 
 
+def test_benchmark_failed_seeds_and_seeds_needed_by_hand():
+  """benchmarks/ppo_vs_sb3: failed-seed counts with Fisher's p, and the seeds needed."""
+  from benchmarks import ppo_vs_sb3  # pylint: disable=g-import-not-at-top
+  # Failed: below half the best score (1000 -> below 500). 4 of 4 against 0 of 4:
+  # Fisher's two-sided p = 2 / C(8, 4) = 2 / 70 (the two most extreme tables).
+  fo, fs, p = ppo_vs_sb3.failed_seeds([100, 200, 300, 499], [500, 900, 1000, 950])
+  assert (fo, fs) == (4, 0) and p == pytest.approx(2 / 70, rel=1e-9)
+  # SD 14.14 each (var 200), margin 10% of 100: d = 10 / 14.14 = 0.707; the normal
+  # approximation 2 (1.960 + 0.842)^2 / d^2 = 31.4, Student's t a little more.
+  n = ppo_vs_sb3.seeds_for_power([90.0, 110.0], [90.0, 110.0])
+  assert 31 <= n <= 34
+  assert ppo_vs_sb3.seeds_for_power([1000.0] * 3, [1000.0] * 4) == 2.0  # solved
+
+
 def test_welch_contrast_of_two_is_welchs_interval_and_test():
   """welch_contrast with weights (1, -1) is Welch's interval and t-test."""
   x, y = [1.0, 3.0, 4.0, 8.0], [2.0, 2.5, 2.0, 3.0, 2.5]
