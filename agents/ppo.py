@@ -5,8 +5,9 @@ networks, the observation normaliser, GAE, the training loop (rollout,
 advantages, update), the trained ``Agent`` and save/load. The config
 (``PPOConfig`` and its presets, ``agents/config.py``) and the dm_env boundary
 (observation keys, flattening, spec checks, ``agents/envspec.py``) are torch-free
-modules, re-exported here, so that the experiment driver never imports torch. Every choice, with its stable-baselines source line,
-is in ``docs/ppo.md``.
+modules, re-exported here, so that the experiment driver checks a sweep's flags
+and envs without importing torch. Every choice, with its stable-baselines source
+line, is in ``docs/ppo.md``.
 
 Presets
     ``paper`` is stable-baselines (v2) PPO1 with
@@ -48,7 +49,7 @@ import io
 import math
 import pickle
 import time
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import warnings
 

@@ -73,11 +73,11 @@ import inspect
 from absl import logging
 from dm_control import composer
 from dm_control import mjcf
+from dm_control.composer import variation
+from dm_control.composer.observation import observable as observable_lib
 from dm_control.mjcf import debugging
 from dm_control.mjcf import physics as mjcf_physics
 from dm_control.mujoco import wrapper
-from dm_control.composer import variation
-from dm_control.composer.observation import observable as observable_lib
 from dm_control.rl import control
 import dm_env
 import mujoco
