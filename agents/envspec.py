@@ -118,7 +118,7 @@ def _action_signature(action_spec) -> Dict[str, Any]:
 _MAX_ABS_BOUND = 1e6  # bounds beyond this are "effectively unbounded" (MuJoCo's 1e10 default)
 
 
-def _check_env(env) -> Tuple[Tuple[KeyPath, ...], Dict[str, Any]]:
+def check_env(env) -> Tuple[Tuple[KeyPath, ...], Dict[str, Any]]:
   """Validates one env; returns its observation keys and action signature."""
   if not isinstance(env, dm_env.Environment):
     raise TypeError(f'expected a dm_env.Environment, got {type(env).__name__}')

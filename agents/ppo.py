@@ -61,7 +61,7 @@ from agents import atomic
 from agents.config import PPOConfig
 from agents.config import PRESETS
 from agents.envspec import KeyPath  # pylint: disable=unused-import
-from agents.envspec import _check_env  # pylint: disable=unused-import
+from agents.envspec import check_env as _check_env
 from agents.envspec import _observation_signature
 from agents.envspec import _spec_differences
 from agents.envspec import flatten_observation

@@ -373,17 +373,17 @@ def make_config(domain: str = HAND_DOMAIN,
                   f'{total_steps!r}.')
   if not _is_int(seed) or seed < 0:
     errors.append(f'--seed must be an integer >= 0, got {seed!r}.')
-  from agents import config as ppo  # pylint: disable=g-import-not-at-top  (torch-free)
+  from agents import config as learner  # pylint: disable=g-import-not-at-top  (torch-free)
   cfg_dict = None
-  if preset not in ppo.PRESETS:
-    errors.append(f'Unknown --preset {preset!r}; valid presets: {", ".join(ppo.PRESETS)}.')
+  if preset not in learner.PRESETS:
+    errors.append(f'Unknown --preset {preset!r}; valid presets: {", ".join(learner.PRESETS)}.')
   elif ppo_config is not None:
     try:
-      cfg_dict = ppo.PPOConfig.from_dict(dict(ppo_config)).to_dict()
+      cfg_dict = learner.PPOConfig.from_dict(dict(ppo_config)).to_dict()
     except (TypeError, ValueError) as e:
       errors.append(f'ppo_config: {e}')
   else:
-    cfg_dict = ppo.PPOConfig.preset(preset).to_dict()
+    cfg_dict = learner.PPOConfig.preset(preset).to_dict()
   if not _is_int(eval_episodes) or eval_episodes < 0:
     errors.append(f'--eval_episodes must be an integer >= 0, got {eval_episodes!r}.')
   if workers is None and not (launcher == 'ray' and ray_address):

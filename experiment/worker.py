@@ -87,7 +87,7 @@ def check_condition(domain: str, task: str, task_kwargs: Mapping[str, Any],
   except (ValueError, TypeError, KeyError) as e:
     raise SweepError(f'Cannot build {condition}/{sensing}: {e}') from e
   try:
-    envspec._check_env(env)  # pylint: disable=protected-access
+    envspec.check_env(env)
   except (ValueError, TypeError) as e:
     raise SweepError(f'--domain={domain} --task={task}: the PPO cannot use this env: '
                      f'{e}.') from e
