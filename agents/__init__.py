@@ -1,2 +1,3 @@
 """Learners for hand_suite: a hand-written PyTorch PPO (``agents.ppo``, presets ``paper``
-and ``modern``) and the project's one atomic file writer (``agents.atomic``)."""
+and ``modern``; its config and dm_env boundary in the torch-free ``agents.config`` and
+``agents.envspec``) and the project's one atomic file writer (``agents.atomic``)."""
