@@ -294,14 +294,10 @@ def welch_ci(x: Sequence[float], y: Sequence[float],
   _check_confidence(confidence)
   if x.size < 2 or y.size < 2:
     return float('nan'), float('nan')
-  vx, vy = np.var(x, ddof=1) / x.size, np.var(y, ddof=1) / y.size
-  se2 = vx + vy
-  if se2 == 0:
+  c = welch_contrast([x, y], [1.0, -1.0], confidence)
+  if math.isnan(c['df']):  # both variances 0
     return float('nan'), float('nan')
-  df = se2 ** 2 / (vx ** 2 / (x.size - 1) + vy ** 2 / (y.size - 1))
-  half = scipy_stats.t.ppf(0.5 + confidence / 2, df) * math.sqrt(se2)
-  diff = float(x.mean() - y.mean())
-  return float(diff - half), float(diff + half)
+  return c['lo'], c['hi']
 
 
 def welch_contrast(samples: Sequence[Sequence[float]], weights: Sequence[float],

@@ -260,8 +260,12 @@ def test_benchmark_failed_seeds_and_seeds_needed_by_hand():
 
 
 def test_welch_contrast_of_two_is_welchs_interval_and_test():
-  """welch_contrast with weights (1, -1) is Welch's interval and t-test."""
-  x, y = [1.0, 3.0, 4.0, 8.0], [2.0, 2.5, 2.0, 3.0, 2.5]
-  c = stats.welch_contrast([x, y], [1.0, -1.0])
-  assert (c['lo'], c['hi']) == pytest.approx(stats.welch_ci(x, y), rel=1e-12)
-  assert c['p'] == pytest.approx(stats.welch_t(x, y)[1], rel=1e-9)
+  """welch_contrast with weights (1, -1): R's t.test(var.equal = FALSE) on the sleep data."""
+  c = stats.welch_contrast([SLEEP_1, SLEEP_2], [1.0, -1.0])
+  assert (c['lo'], c['hi']) == pytest.approx((-3.3654832, 0.2054832), abs=5e-8)
+  assert c['p'] == pytest.approx(0.07939, abs=5e-6)
+  assert c['df'] == pytest.approx(17.776, abs=5e-4)
+  # Both variances 0: the contrast is exact (welch_ci says nan: no interval).
+  exact = stats.welch_contrast([[2.0, 2.0], [1.0, 1.0, 1.0]], [1.0, -1.0])
+  assert (exact['lo'], exact['diff'], exact['hi']) == (1.0, 1.0, 1.0)
+  assert all(math.isnan(v) for v in stats.welch_ci([2.0, 2.0], [1.0, 1.0, 1.0]))
