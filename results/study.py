@@ -48,8 +48,12 @@ class Sweep:
   n_planned: int
   samples: int
   preset: str = 'paper'
-  grid: bool = False  # a grid of conditions (the continuum), no one main condition
-  n_conditions: int = 1  # planned conditions
+  n_conditions: int = 1  # planned conditions; more than one: a grid (the continuum)
+
+  @property
+  def grid(self) -> bool:
+    """A grid of conditions, with no one main condition."""
+    return self.n_conditions > 1
 
 
 # The study's design (README "Reference results"): sweeps 1-6.
@@ -60,7 +64,7 @@ DESIGN = (
           '(0.9 s, ratio 1)', ('none', 'touch', 'force'), 50, 100_000),
     Sweep('roll_damped_stiffness', 'continuum: `roll_damped` with the springdamper off and '
           'hinge stiffness 0, 1, 10, 100, 1000 N·m/rad', ('none', 'force'), 10, 100_000,
-          grid=True, n_conditions=5),
+          n_conditions=5),
     Sweep('roll_spring', '`roll_spring`, Task 2 as the paper\'s text defines it '
           '(30000 N·m/rad)', ('none', 'touch', 'force'), 5, 1_000_000),
     Sweep('roll_damped_modern', '`roll_damped` under the `modern` learner preset',
@@ -392,20 +396,24 @@ def _null_reading(effect: Comparison, vs_real: Comparison, vs_none: Comparison) 
           + f'so {reading}.')
 
 
+def _by_stiffness(l: Loaded) -> List[Tuple[float, measures_lib.Condition]]:
+  """(hinge stiffness, condition) of a grid sweep, by stiffness."""
+  return sorted(((float(c.task_kwargs['hinge_stiffness']), c) for c in l.conditions.values()
+                 if 'hinge_stiffness' in c.task_kwargs), key=lambda t: t[0])
+
+
 def _continuum_section(loaded: Dict[str, Loaded]) -> List[str]:
   lines = ['## Along the continuum: hinge stiffness', '']
   l = loaded.get('roll_damped_stiffness')
   if l is None:
     return lines + ['Not run yet.', '']
   points = []
-  for cond in l.conditions.values():
-    k = cond.task_kwargs.get('hinge_stiffness')
+  for k, cond in _by_stiffness(l):
     c = compare(cond, 'force', 'none')
-    if k is not None and c is not None:
+    if c is not None:
       means = {lv: cond.timing.rad_per_s(float(cond.values[MEASURE][lv].mean()))
                for lv in ('none', 'force')}
-      points.append((float(k), c, means))
-  points.sort(key=lambda t: t[0])
+      points.append((k, c, means))
   lines += ['The springdamper is off, so stiffness 0 is `roll`\'s free hinge. Mean '
             'rotation rate of each level and the force effect, per stiffness:', '',
             '| hinge stiffness (N·m/rad) | none, rad/s | force, rad/s | force − none, rad/s '
@@ -518,8 +526,7 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
       continue
     done = ', '.join(f'{lv} {n}' for lv, n in _finished(l).items())
     if sweep.grid:
-      per = sorted(((float(c.task_kwargs.get('hinge_stiffness', 'nan')), c)
-                    for c in l.conditions.values()), key=lambda t: t[0])
+      per = _by_stiffness(l)
       done = '; '.join(f'stiffness {k:g}: ' + ', '.join(
           f'{lv} {len(c.runs.get(lv, []))}' for lv in sweep.levels) for k, c in per)
       if len(per) < sweep.n_conditions:
