@@ -225,10 +225,8 @@ def compare(ours, sb3):
     return dict(p=float('nan'), diff=float('nan'), lo=float('nan'), hi=float('nan'),
                 verdict='too few seeds')
   c = stats.welch_contrast([a, b], [1.0, -1.0])
-  diff, lo = c['diff'], c['lo']
-  verdict = 'non-inferior' if lo > -0.1 * b.mean() else 'not shown non-inferior'
-  return dict(p=c['p'], diff=float(diff), lo=float(lo), hi=float(c['hi']),
-              verdict=verdict)
+  verdict = 'non-inferior' if c['lo'] > -0.1 * b.mean() else 'not shown non-inferior'
+  return dict(p=c['p'], diff=c['diff'], lo=c['lo'], hi=c['hi'], verdict=verdict)
 
 
 def seeds_for_power(ours, sb3, power=0.8):
@@ -281,19 +279,19 @@ def report(out_dir):
         f'{"failed (p)":>14s} {"seeds":>6s}')
   for task in sorted({k[0] for k in scores}):
     for preset in PRESETS:
-      o = scores.get((task, preset, 'ours'), {})
-      s = scores.get((task, preset, 'sb3'), {})
+      o = list(scores.get((task, preset, 'ours'), {}).values())
+      s = list(scores.get((task, preset, 'sb3'), {}).values())
       if not o and not s:
         continue
-      om, oh = _mean_ci(list(o.values())) if o else (float('nan'),) * 2
-      sm, sh = _mean_ci(list(s.values())) if s else (float('nan'),) * 2
-      c = compare(list(o.values()), list(s.values()))
-      fo, fs, fp = failed_seeds(list(o.values()), list(s.values()))
+      om, oh = _mean_ci(o) if o else (float('nan'),) * 2
+      sm, sh = _mean_ci(s) if s else (float('nan'),) * 2
+      c = compare(o, s)
+      fo, fs, fp = failed_seeds(o, s)
       print(f'{task:24s} {preset:7s} {om:8.1f} +- {oh:5.1f} ({len(o):2d}) '
             f'{sm:8.1f} +- {sh:5.1f} ({len(s):2d}) {c["p"]:8.3f} '
             f'[{c["lo"]:7.1f}, {c["hi"]:7.1f}]  {c["verdict"]:28s} '
             f'{fo:>3d} / {fs:<3d}({fp:.2f}) '
-            f'{seeds_for_power(list(o.values()), list(s.values())):6.0f}')
+            f'{seeds_for_power(o, s):6.0f}')
 
 
 def main():
