@@ -21,7 +21,9 @@ ball's three slides and its hinge), with a tactile observable only if
 v1 are the same physics (v1 only adds sensors that nothing reads); v2 drops the palm
 motor and has a ball z damping ratio of 2.5 instead of 1. Each difference is a task
 keyword, so a sweep can take the files apart (`palm_slide`, `palm_motor`,
-`ball_z_damping_ratio`, `observe_tactile`).
+`ball_z_damping_ratio`, `observe_tactile`). `ball_observables` (as in the clean
+family) drops the ball's joints from `qpos` and `qvel`; with `observe_tactile=True`
+the sensor options and `tactile_scale`, `tactile_transform` act on the readings.
 
 The palm motor. v0 and v1 declare `<motor name="slider" gear="4000" joint="palm"/>`
 (line 319) without ctrlrange or ctrllimited. The files' `<default>` holds
@@ -131,8 +133,11 @@ _KWARGS = {
     'physics_timestep': 'a number > 0 (s)',
     'time_limit': 'a number > 0 (s), a multiple of control_timestep',
     'reset_noise_scale': 'a number >= 0 (rad or m; rad/s or m/s)',
+    'ball_observables': tasks.BALL_OBSERVABLES_VALID,
 }
-TASK_KWARGS = tuple(_KWARGS) + tuple(sensing_lib.SENSOR_OPTIONS)
+# Options that act on the tactile observation (valid only with observe_tactile=True).
+TACTILE_OPTIONS = tuple(sensing_lib.SENSOR_OPTIONS) + tuple(sensing_lib.INPUT_OPTIONS)
+TASK_KWARGS = tuple(_KWARGS) + TACTILE_OPTIONS
 
 
 @tasks.SUITE.add('authors')
@@ -157,13 +162,16 @@ def roll_authors(sensing='none', random=None, environment_kwargs=None, **task_kw
   kw = resolve(sensing, task_kwargs)
   sensor_model = sensing_lib.SensorModel(
       **{k: v for k, v in task_kwargs.items() if k in sensing_lib.SENSOR_OPTIONS})
+  tactile_input = sensing_lib.TactileInput(
+      **{k: v for k, v in task_kwargs.items() if k in sensing_lib.INPUT_OPTIONS})
   task = AuthorsRoll(
       sensing=sensing,
       hand=file_hand(kw['palm_slide'], kw['palm_motor']),
       ball=file_ball(kw['ball_z_damping_ratio']),
       control_timestep=kw['control_timestep'], physics_timestep=kw['physics_timestep'],
       time_limit=kw['time_limit'], reset_noise_scale=kw['reset_noise_scale'],
-      observe_tactile=kw['observe_tactile'], sensor_model=sensor_model)
+      observe_tactile=kw['observe_tactile'], sensor_model=sensor_model,
+      tactile_input=tactile_input, ball_observables=kw['ball_observables'])
   return tasks.make_environment(task, random, environment_kwargs)
 
 
@@ -191,9 +199,13 @@ def check_task_kwargs(task_kwargs):
   for name, value in task_kwargs.items():
     if name in sensing_lib.SENSOR_OPTIONS:
       sensing_lib.SensorModel(**{name: value})
+    elif name in sensing_lib.INPUT_OPTIONS:
+      sensing_lib.TactileInput(**{name: value})
+    elif name == 'ball_observables':
+      tasks.ball_observable_names(value)
     elif not _valid(name, value):
       raise ValueError(f'{name} must be {_KWARGS[name]}, got {value!r}')
-  sensor = sorted(set(task_kwargs) & set(sensing_lib.SENSOR_OPTIONS))
+  sensor = sorted(set(task_kwargs) & set(TACTILE_OPTIONS))
   if sensor and not task_kwargs.get('observe_tactile', False):
     raise ValueError(f'{", ".join(sensor)} acts on tactile observations: pass '
                      'observe_tactile=True as well (roll_authors observes none by default)')
@@ -216,7 +228,8 @@ def resolve(level, task_kwargs):
   kw = dict(palm_slide=True, palm_motor=f.palm_motor,
             ball_z_damping_ratio=f.ball_z_damping_ratio, observe_tactile=False,
             control_timestep=CONTROL_TIMESTEP, physics_timestep=PHYSICS_TIMESTEP,
-            time_limit=TIME_LIMIT, reset_noise_scale=RESET_NOISE_SCALE)
+            time_limit=TIME_LIMIT, reset_noise_scale=RESET_NOISE_SCALE,
+            ball_observables='all')
   if task_kwargs.get('palm_slide') is False and 'palm_motor' not in task_kwargs:
     kw['palm_motor'] = None   # no slide, no motor on it
   kw.update({k: v for k, v in task_kwargs.items() if k in _KWARGS})
@@ -262,7 +275,8 @@ class AuthorsRoll(tasks.Roll):
   def __init__(self, sensing='none', hand=None, ball=None,
                control_timestep=CONTROL_TIMESTEP, physics_timestep=PHYSICS_TIMESTEP,
                time_limit=TIME_LIMIT, reset_noise_scale=RESET_NOISE_SCALE,
-               observe_tactile=False, sensor_model=None):
+               observe_tactile=False, sensor_model=None, tactile_input=None,
+               ball_observables='all'):
     """Builds the task.
 
     Args:
@@ -277,6 +291,12 @@ class AuthorsRoll(tasks.Roll):
         of the normal qvel draw at reset.
       observe_tactile: add the level's tactile observable (our pad sensors).
       sensor_model: a `sensing.SensorModel` for that observable; None for ideal.
+      tactile_input: a `sensing.TactileInput` (that observable's scaling for the
+        learner); None for none.
+      ball_observables: which of the ball's joints `qpos` and `qvel` include, a key
+        of `tasks.BALL_OBSERVABLES`: 'all' (the files), 'none' (the hand's joints
+        only), 'no_velocity' (the ball's positions, not its velocities) or 'angle'
+        (the hinge's position alone). The hand's joints are always observed.
 
     Raises:
       ValueError: for an unknown level, inconsistent timesteps or a negative noise.
@@ -291,7 +311,8 @@ class AuthorsRoll(tasks.Roll):
         ball=ball if ball is not None else file_ball(f.ball_z_damping_ratio),
         control_timestep=control_timestep, physics_timestep=physics_timestep,
         time_limit=time_limit, init_noise=reset_noise_scale,
-        init_velocity_noise=reset_noise_scale, sensor_model=sensor_model)
+        init_velocity_noise=reset_noise_scale, sensor_model=sensor_model,
+        tactile_input=tactile_input, ball_observables=ball_observables)
     self.root_entity.mjcf_model.option.set_attributes(
         iterations=SOLVER_ITERATIONS, tolerance=SOLVER_TOLERANCE)
     self._reset_noise_scale = float(reset_noise_scale)
@@ -303,18 +324,27 @@ class AuthorsRoll(tasks.Roll):
     if observe_tactile and kind:
       for finger in self.hand.fingers:
         getattr(finger.observables, kind).enabled = True
-    # Every joint of the model, in model order (checked after compile).
+    # Every joint of the model, in model order (checked after compile); the
+    # observed ones are these less the ball's joints `ball_observables` hides.
     self._joints = tuple(self.root_entity.mjcf_model.find_all('joint'))
+    shown = tasks.ball_observable_names(ball_observables)
+    ball = self.ball
+    hidden_pos = (() if 'position' in shown else ball.slides) + (
+        () if 'angle' in shown else (ball.hinge,))
+    hidden_vel = (() if 'velocity' in shown else ball.slides) + (
+        () if 'angular_velocity' in shown else (ball.hinge,))
     self._task_observables = collections.OrderedDict(
-        qpos=observable.MJCFFeature('qpos', self._joints),
-        qvel=observable.MJCFFeature('qvel', self._joints))
+        qpos=observable.MJCFFeature(
+            'qpos', [j for j in self._joints if j not in hidden_pos]),
+        qvel=observable.MJCFFeature(
+            'qvel', [j for j in self._joints if j not in hidden_vel]))
     for obs in self._task_observables.values():
       obs.enabled = True
     self._low = self._high = None
 
   @property
   def task_observables(self):
-    """`qpos` and `qvel`: every joint's position and velocity, in model order."""
+    """`qpos` and `qvel`: the observed joints' positions and velocities, model order."""
     return self._task_observables
 
   @property

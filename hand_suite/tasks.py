@@ -71,6 +71,8 @@ BALL_OBSERVABLES = {
     'no_velocity': ('position', 'angle'),
     'angle': ('angle',),
 }
+BALL_OBSERVABLES_VALID = ('one of ' + ', '.join(repr(c) for c in BALL_OBSERVABLES)
+                          + " (None = 'none')")
 GRAVITY = (0.0, 0.0, -9.8)   # m/s^2 (authors' model)
 SENSING_LEVELS = sensing_lib.SENSING_LEVELS
 ALL_SENSING_LEVELS = sensing_lib.ALL_SENSING_LEVELS
@@ -89,8 +91,7 @@ _KWARGS = {
     'init_noise': 'a number >= 0 (rad or m)',
     'hinge_init_noise': 'None (= init_noise) or a number >= 0 (rad)',
     'init_velocity_noise': 'a number >= 0 (rad/s or m/s)',
-    'ball_observables': ('one of ' + ', '.join(repr(c) for c in BALL_OBSERVABLES)
-                         + ' (None = \'none\')'),
+    'ball_observables': BALL_OBSERVABLES_VALID,
 }
 TASK_KWARGS = (tuple(_KWARGS) + tuple(sensing_lib.SENSOR_OPTIONS)
                + tuple(sensing_lib.INPUT_OPTIONS))

@@ -129,6 +129,45 @@ def test_observation_is_qpos_qvel_without_tactile_unless_asked(level):
   assert [k for k in spec if k not in tactile] == ['qpos', 'qvel']
 
 
+# ball_observables -> the ball's qpos and qvel entries still observed (of 7-10:
+# slide_x, slide_y, slide_z, hinge); the hand's 7 joints are always observed.
+BALL_SHOWN = {'all': ([7, 8, 9, 10], [7, 8, 9, 10]), 'none': ([], []),
+              'no_velocity': ([7, 8, 9, 10], []), 'angle': ([10], [])}
+
+
+@pytest.mark.parametrize('choice', list(BALL_SHOWN))
+def test_ball_observables_hide_the_balls_joints_of_qpos_and_qvel(choice):
+  env = _env('touch', ball_observables=choice)
+  pos, vel = BALL_SHOWN[choice]
+  ts = env.reset()
+  for _ in range(3):
+    ts = env.step(np.full(env.action_spec().shape, 0.3))
+    np.testing.assert_array_equal(ts.observation['qpos'],
+                                  env.physics.data.qpos[list(range(7)) + pos])
+    np.testing.assert_array_equal(ts.observation['qvel'],
+                                  env.physics.data.qvel[list(range(7)) + vel])
+  assert env.fast_step_active, env.fast_step_fallback_reason
+  # The physics and the reward are the file's whatever the policy sees.
+  assert _xml(env) == _xml(_env('touch'))
+
+
+def test_tactile_input_scales_the_observed_readings():
+  plain, scaled = (_env('force', observe_tactile=True, **kw)
+                   for kw in ({}, dict(tactile_scale=50.0, tactile_transform='log1p')))
+  for env in (plain, scaled):
+    env.random_state.seed(1)
+    env.reset()
+  touched = 0
+  for _ in range(30):
+    a, b = (env.step(np.full(env.action_spec().shape, 0.8)) for env in (plain, scaled))
+    for key in (f'hand/finger_{i}/force' for i in range(3)):
+      x = a.observation[key] / 50.0
+      touched += bool(np.any(x))
+      np.testing.assert_allclose(b.observation[key], np.sign(x) * np.log1p(np.abs(x)),
+                                 rtol=1e-12)
+  assert touched > 10 and scaled.task.tactile_input.scale == 50.0
+
+
 def test_action_specs_and_the_palm_motor_as_gym_and_ppo1_saw_it():
   specs = {lv: _env(lv).action_spec() for lv in LEVELS}
   assert [s.shape for s in specs.values()] == [(10,), (10,), (9,)]
@@ -257,6 +296,8 @@ def test_bad_input_is_one_line_naming_the_choices():
       (dict(hinge_stiffness=1.0), 'valid: sensing, random, palm_slide'),
       (dict(palm_slide=False, palm_motor='dead'), 'needs palm_slide=True'),
       (dict(sensor_noise=1.0), 'observe_tactile=True'),
+      (dict(tactile_scale=10.0), 'observe_tactile=True'),
+      (dict(ball_observables='ball'), "ball_observables must be one of 'all', 'none'"),
   ]
   for kwargs, words in cases:
     with pytest.raises(ValueError) as e:
