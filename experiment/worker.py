@@ -62,7 +62,9 @@ def make_env(domain: str, task: str, task_kwargs: Mapping[str, Any], sensing: st
 
 def episode_steps(env) -> int:
   """Returns the control steps of one episode (1000 if the env does not say)."""
-  step_limit = getattr(env, '_step_limit', None)  # dm_control.rl.control.Environment
+  step_limit = getattr(getattr(env, 'task', None), 'step_limit', None)  # hand_suite
+  if step_limit is None:
+    step_limit = getattr(env, '_step_limit', None)  # dm_control.rl.control.Environment
   if step_limit is None:
     time_limit = getattr(env, '_time_limit', None)  # composer.Environment
     if time_limit is not None and math.isfinite(time_limit):

@@ -166,6 +166,15 @@ def test_defaults():
 # Layout: the one rule for finished, on a copy of the committed reference.
 
 
+@pytest.mark.parametrize('task,kwargs,steps', [
+    ('roll', {}, 1000), ('roll', {'time_limit': 0.5}, 50),
+    ('roll', {'control_timestep': 0.02}, 500), ('roll_authors', {}, 1000),
+    ('roll_authors', {'time_limit': 5.0}, 100)])
+def test_episode_steps_are_the_tasks_own(task, kwargs, steps):
+  """What the planned episode count of a finished run (audit) is made of."""
+  assert worker.check_condition('hand', task, kwargs, 'none', 'c') == steps
+
+
 def test_reference_runs_count_as_finished(reference_copy):
   found = layout.discover(reference_copy)
   assert {c: {s: len(r) for s, r in levels.items()} for c, levels in found.items()} == {
