@@ -315,6 +315,34 @@ def summarize(level_runs: Dict[str, List[str]], episodes: int) -> List[dict]:
   return [{k: r.get(k, '') for k in SUMMARY_COLUMNS} for r in rows]
 
 
+def section(condition: str, level_runs: Dict[str, List[str]],
+            heading: str = '###') -> Optional[str]:
+  """The ablation tables of a condition's runs, for its REPORT.md; None without any.
+
+  Args:
+    condition: the condition directory's name.
+    level_runs: {level: run dirs} (the analysed runs; levels without a tactile channel
+      and runs without a complete ablation.csv are left out).
+    heading: the title's Markdown heading level.
+
+  Returns:
+    `markdown` of `summarize` over the episode count most of the runs' ablation.csv
+    files hold (the `--episodes` they were ablated with), or None if no run has one.
+  """
+  import collections  # pylint: disable=g-import-not-at-top
+  counts = collections.Counter()
+  for runs in level_runs.values():
+    for d in runs:
+      found = read_ablation(d)
+      if found and all(c in found for c in CONDITIONS):
+        counts[min(found[c].size for c in CONDITIONS)] += 1
+  if not counts:
+    return None
+  episodes = counts.most_common(1)[0][0]
+  rows = summarize(level_runs, episodes)
+  return markdown(condition, rows, heading) if rows else None
+
+
 def _rps(timing, value):
   out = timing.rad_per_s(value)
   return '' if out is None else out
@@ -356,11 +384,17 @@ def _fmt_p(p) -> str:
   return f'{p:.2g}' if p >= 1e-4 else '< 1e-4'
 
 
-def markdown(condition: str, rows: List[dict]) -> str:
-  """The per-level tables of one condition directory, in Markdown."""
+def markdown(condition: str, rows: List[dict], heading: str = '#') -> str:
+  """The per-level tables of one condition directory, in Markdown.
+
+  Args:
+    condition: the condition directory's name.
+    rows: `summarize`'s rows.
+    heading: the Markdown heading level of the title ('#' alone; deeper in a report).
+  """
   unit = 'rad/s' if any(r['mean_rad_per_s'] != '' for r in rows) else 'return'
   col = (lambda r, k: r[f'{k}_rad_per_s']) if unit == 'rad/s' else (lambda r, k: r[k])
-  lines = [f'# Test-time ablation of `{condition}`', '',
+  lines = [f'{heading} Test-time ablation of `{condition}`', '',
            'Each trained policy, evaluated as the sweep evaluates it (deterministic, its '
            'evaluation seed), with its tactile readings shown as they are (real), redrawn '
            'each step from an episode of its own real readings (null), that episode in its '

@@ -43,6 +43,7 @@ from experiment import audit
 from experiment import config as config_lib
 from experiment import layout
 from experiment import manifest as manifest_lib
+from results import ablate
 from results import conditions as conditions_lib
 from results import figures
 from results import measures as measures_lib
@@ -167,7 +168,9 @@ def _analyze_condition(results_dir: str, name: str, cond, n_resamples: int,
   layout.atomic_write(md_path, md)
   files += [csv_path, md_path]
   out = {'condition': cond, 'tables': stats_tables, 'figures': figs, 'md': md,
-         'csv': csv_path, 'files': files}
+         'csv': csv_path, 'files': files,
+         'ablation': ablate.section(name, {lv: [r.path for r in rs]
+                                           for lv, rs in cond.runs.items()})}
   rule = trimming.rule_for(cond.domain, cond.task)
   if (trim and rule is not None and trimming.MEASURE in cond.values
       and any(lv in cond.values[trimming.MEASURE] for lv in trimming.LEVELS)):

@@ -180,7 +180,7 @@ def _power_section(conditions: Dict[str, dict]) -> List[str]:
       any_table = True
       lines += [f'**{name}**', '', text]
   if not any_table:
-    lines += ['No condition has two sensing levels: no power to compute.', '']
+    lines += ['No condition has a compared pair of levels: no power to compute.', '']
   return lines
 
 
@@ -266,6 +266,9 @@ def _condition_section(links: _Links, name: str, c: dict, smooth: int) -> List[s
               f'*{title}. Boxes: quartiles and median; diamond: mean; dots: every run; '
               f'{tests}.{links.pdf(c["figures"][measure])}*', '']
   lines += [c['md'], f'Machine-readable: `{links.rel(c["csv"])}`.', '']
+  if c.get('ablation'):
+    lines += [c['ablation'], 'Machine-readable: each run\'s `ablation.csv` (written by '
+              '`python -m results.ablate`).', '']
   return lines
 
 

@@ -113,6 +113,11 @@ def family(x_level: str, y_level: str) -> str:
   return 'control' if is_null(x_level) or is_null(y_level) else 'primary'
 
 
+NO_PAIR = ('No pair is compared: real levels are compared with each other, and a null '
+           'control with `none` and with the real level it imitates; these levels hold '
+           'none of those pairs, so there are no p-values.')
+
+
 def pairs(levels: Sequence[str]) -> List[tuple]:
   """The (x, y) pairs compared, y earlier in the display order.
 
@@ -366,8 +371,10 @@ def stats_md(cond: measures_lib.Condition, tables: Dict[str, dict]) -> str:
               f'[{fmt_fraction(r["learn_diff_ci_low"])}, '
               f'{fmt_fraction(r["learn_diff_ci_high"])}]'
               f'{mark} | {fmt_p(r["p_fisher"])} | {fmt_p(r["p_fisher_holm"])} |')
-    else:
+    elif len(m['levels']) == 1:
       lines += ['', 'One sensing level only: no comparison, no p-values.']
+    else:
+      lines += ['', NO_PAIR]
     lines.append('')
   controls = any(family(r['level_x'], r['level_y']) == 'control'
                  for m in tables.values() for r in m['pairs'])

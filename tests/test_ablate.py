@@ -115,6 +115,26 @@ def test_ablation_table_is_the_paired_t_of_the_files(sweep):
   assert '| force | 2 | 4 |' in md
 
 
+def test_the_sweeps_report_embeds_the_ablation_tables(sweep, tmp_path):
+  _, out = sweep
+  copy = tmp_path / 'copy'
+  shutil.copytree(out, copy, ignore=shutil.ignore_patterns('*.pt'))
+  proc = _run([f'--results_dir={copy}'], REPO, 'results.analyze')
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  report = open(copy / 'REPORT.md', encoding='utf-8').read()
+  own = open(copy / f'{CONDITION}_ablation.md', encoding='utf-8').read()
+  body = own.split('\n', 1)[1]   # the same tables under the report's own heading
+  assert f'### Test-time ablation of `{CONDITION}`\n' + body in report
+  # Without the ablation files the report has no such section.
+  for level in ('force', 'touch_null'):
+    for k in (0, 1):
+      os.remove(os.path.join(layout.run_dir(str(copy), CONDITION, level, k),
+                             ablate.ABLATION))
+  proc = _run([f'--results_dir={copy}'], REPO, 'results.analyze')
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  assert 'Test-time ablation' not in open(copy / 'REPORT.md', encoding='utf-8').read()
+
+
 def test_ablation_rerun_keeps_complete_files(sweep):
   _, out = sweep
   path = os.path.join(layout.run_dir(str(out), CONDITION, 'force', 0), ablate.ABLATION)
