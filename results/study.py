@@ -72,8 +72,8 @@ DESIGN = (
     Sweep('roll_damped_modern', '`roll_damped` under the `modern` learner preset',
           ('none', 'force'), 20, 100_000, 'modern'),
     Sweep('roll_authors', '`roll_authors`, the authors\' published configuration: each '
-          'level its own model file, no level observing touch (pilot)',
-          ('none', 'touch', 'force'), 10, 100_000),
+          'level its own model file, no level observing touch',
+          ('none', 'touch', 'force'), 50, 100_000),
 )
 
 
