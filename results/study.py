@@ -30,31 +30,17 @@ import numpy as np
 
 from experiment import layout
 from results import analyze
+from results import comparisons
+from results.comparisons import (ALPHA, MEASURE, Comparison, Loaded, Sweep, call_of,
+                                 compare, count_text, effect_difference, finished,
+                                 main_condition, samples_text, signed)
 from results import measures as measures_lib
+from results import questions
 from results import stats
 from results import tables
 from results import trimming
 
-ALPHA = 0.05
 NEAR = 0.10  # "close to significant": raw p below this
-MEASURE = measures_lib.PRIMARY  # last10
-
-
-@dataclasses.dataclass(frozen=True)
-class Sweep:
-  """One sweep of the study design."""
-  directory: str  # under the reference directory
-  what: str
-  levels: Tuple[str, ...]
-  n_planned: int
-  samples: int
-  preset: str = 'paper'
-  n_conditions: int = 1  # planned conditions; more than one: a grid (the continuum)
-
-  @property
-  def grid(self) -> bool:
-    """A grid of conditions, with no one main condition."""
-    return self.n_conditions > 1
 
 
 # The study's design (README "Reference results"): sweeps 1-6, and the authors'
@@ -75,6 +61,8 @@ DESIGN = (
           'level its own model file, no level observing touch',
           ('none', 'touch', 'force'), 50, 100_000),
 )
+FIRST_ROUND = tuple(sweep.directory for sweep in DESIGN)
+DESIGN += questions.SWEEPS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,107 +126,29 @@ RULES_TEXT = (
     'for 80%" is the planning figure for that difference.')
 
 
-def _call(p_holm: float, direction: float) -> str:
-  """'+' / '−' for a Holm-significant difference of that sign, else '0'."""
-  if math.isnan(p_holm) or p_holm >= ALPHA or direction == 0:
-    return '0'
-  return '+' if direction > 0 else '−'
+TESTS = ('mean', 'rank')  # Student's t, Mann–Whitney U; 'learn': Fisher's exact test
+TEST_NAMES = {'mean': 'Student\'s t', 'rank': 'Mann–Whitney', 'learn': 'Fisher (learn fraction)'}
 
 
-@dataclasses.dataclass
-class Comparison:
-  """a − b on one condition and measure."""
-  a: str
-  b: str
-  n_a: int
-  n_b: int
-  diff: float  # return units
-  lo: float  # Student's 95% interval
-  hi: float
-  rad_s: float  # the same three in rad/s
-  lo_rad_s: float
-  hi_rad_s: float
-  g: float
-  p: float  # Student's t
-  p_holm: float
-  power: float
-  runs_needed: float
-  p_better: float = float('nan')  # P(a run of a beats a run of b), ties ½
-  p_rank: float = float('nan')  # Mann–Whitney U
-  p_rank_holm: float = float('nan')
-  learned_a: Optional[int] = None  # runs above the learn threshold
-  learned_b: Optional[int] = None
-  p_fisher: float = float('nan')
-
-  @property
-  def too_small(self) -> bool:
-    return tables.too_small(min(self.n_a, self.n_b))
-
-  def call(self) -> str:
-    """'+' / '−' when both tests find a − b positive / negative after Holm, '0' when
-    neither finds a difference, '?' when they disagree."""
-    mean = _call(self.p_holm, self.diff)
-    rank = _call(self.p_rank_holm, self.p_better - 0.5)
-    return mean if mean == rank else '?'
-
-  def text(self) -> str:
-    learn = ('' if self.learned_a is None else
-             f', runs that learn {self.learned_a}/{self.n_a} against '
-             f'{self.learned_b}/{self.n_b} (Fisher p = {tables.fmt_p(self.p_fisher)})')
-    return (f'{self.a} − {self.b} = {_signed(self.rad_s)} rad/s '
-            f'[{tables.fmt(self.lo_rad_s)}, {tables.fmt(self.hi_rad_s)}], g = '
-            f'{tables.fmt(self.g, 2)}, Student p = {tables.fmt_p(self.p)} (Holm '
-            f'{tables.fmt_p(self.p_holm)}), Mann–Whitney p = {tables.fmt_p(self.p_rank)} '
-            f'(Holm {tables.fmt_p(self.p_rank_holm)}){learn}, power '
-            f'{tables.fmt(self.power, 2)}, N = {self.n_a}/{self.n_b}')
-
-
-def _count(v: float) -> str:
-  return 'n/a' if math.isnan(v) else f'{int(v):,}'
-
-
-def _samples(n: int) -> str:
-  return f'1e{int(round(math.log10(n)))}' if n > 0 and math.log10(n).is_integer() else f'{n:,}'
-
-
-def _signed(v: float) -> str:
-  return ('+' if v > 0 else '') + tables.fmt(v)
-
-
-def compare(cond: measures_lib.Condition, a: str, b: str,
-            measure: str = MEASURE) -> Optional[Comparison]:
-  """a − b from the condition's pair and power rows, or None if a level is missing."""
-  if a not in cond.values.get(measure, {}) or b not in cond.values[measure]:
-    return None
-  rows = {(r['level_x'], r['level_y']): r for r in tables.pair_rows(cond, measure)}
-  power = {(r['level_x'], r['level_y']): r for r in tables.power_rows(cond, measure)}
-  key, sign = ((a, b), 1.0) if (a, b) in rows else ((b, a), -1.0)
-  r, pw = rows[key], power[key]
-  lo, hi = sorted((sign * r['student_ci_low'], sign * r['student_ci_high']))
-  rad = cond.timing.rad_per_s
-  learned = (r.get('learned_x'), r.get('learned_y'))
-  learned_a, learned_b = learned if sign > 0 else learned[::-1]
-  return Comparison(
-      a=a, b=b, n_a=int(cond.values[measure][a].size), n_b=int(cond.values[measure][b].size),
-      diff=sign * r['mean_diff'], lo=lo, hi=hi, rad_s=rad(sign * r['mean_diff']),
-      lo_rad_s=rad(lo), hi_rad_s=rad(hi), g=sign * r['hedges_g'], p=r['p_student'],
-      p_holm=r['p_student_holm'], power=pw.get('power', float('nan')),
-      runs_needed=pw.get('runs_needed', float('nan')),
-      p_better=(r['prob_improvement'] if sign > 0 else 1.0 - r['prob_improvement']),
-      p_rank=r['p_mannwhitney'], p_rank_holm=r['p_mannwhitney_holm'],
-      learned_a=learned_a, learned_b=learned_b, p_fisher=r['p_fisher'])
-
-
-TESTS = ('mean', 'rank')  # Student's t, Mann–Whitney U
+def _test(c: Comparison, test: str, adjusted: bool = True) -> Tuple[float, float]:
+  """(p, direction of a − b) of one test: Holm-adjusted or raw."""
+  if test == 'mean':
+    return (c.p_holm if adjusted else c.p), c.diff
+  if test == 'rank':
+    return (c.p_rank_holm if adjusted else c.p_rank), c.p_better - 0.5
+  if test == 'learn':
+    if c.learned_a is None:
+      return float('nan'), 0.0
+    return ((c.p_fisher_holm if adjusted else c.p_fisher),
+            c.learned_a / c.n_a - c.learned_b / c.n_b)
+  raise ValueError(f'unknown test {test!r}')
 
 
 def _rule(claim: Claim, comps: List[Comparison], force_effect: Optional[Comparison],
           test: str) -> str:
-  """The claim's rule applied with one test ('mean' or 'rank')."""
+  """The claim's rule applied with one test ('mean', 'rank' or 'learn')."""
   def call(c: Comparison) -> str:
-    if test == 'mean':
-      return _call(c.p_holm, c.diff)
-    return _call(c.p_rank_holm, c.p_better - 0.5)
+    return call_of(*_test(c, test))
   c = comps[0]
   if claim.rule == 'better':
     return {'+': 'confirmed', '−': 'contradicted'}.get(call(c), 'not confirmed')
@@ -246,7 +156,7 @@ def _rule(claim: Claim, comps: List[Comparison], force_effect: Optional[Comparis
     if call(c) == '+':
       return 'contradicted'
     if (force_effect is not None and call(force_effect) == '+'
-        and (test == 'rank' or c.hi < force_effect.diff)):
+        and (test != 'mean' or c.hi < force_effect.diff)):
       return 'confirmed'
     return 'not confirmed (inconclusive)'
   if claim.rule == 'worse_than_both':
@@ -266,23 +176,23 @@ def _rule(claim: Claim, comps: List[Comparison], force_effect: Optional[Comparis
 
 def _near(c: Comparison, test: str) -> bool:
   """Positive with raw p below `NEAR` (C4's "close to significant")."""
-  p, direction = (c.p, c.diff) if test == 'mean' else (c.p_rank, c.p_better - 0.5)
+  p, direction = _test(c, test, adjusted=False)
   return not math.isnan(p) and p < NEAR and direction > 0
 
 
 def verdict(claim: Claim, comps: List[Comparison],
-            force_effect: Optional[Comparison]) -> str:
+            force_effect: Optional[Comparison], tests: Sequence[str] = TESTS) -> str:
   """The claim's verdict on one variant, by the rules of RULES_TEXT.
 
   Args:
     claim: The claim.
     comps: Its comparisons (x − each of its y levels) on one variant.
     force_effect: force − none on the same variant (C2's rule reads it), or None.
+    tests: the tests whose outcomes must agree (`TESTS`, or with 'learn').
 
   Returns:
-    The rule's outcome when Student's t and Mann–Whitney give the same one;
-    'tests disagree' when they do not; 'too few runs …' below `tables.MIN_RUNS`
-    runs per level.
+    The rule's outcome when every test gives the same one; 'tests disagree' when
+    they do not; 'too few runs …' below `tables.MIN_RUNS` runs per level.
   """
   used = comps + ([force_effect] if claim.rule == 'not_better' and force_effect else [])
   small = [c for c in used if c.too_small]
@@ -291,14 +201,12 @@ def verdict(claim: Claim, comps: List[Comparison],
             f'{tables.MIN_RUNS} per level): no verdict')
   if any(math.isnan(c.p) or math.isnan(c.p_rank) for c in comps):
     return 'cannot be tested (too few runs)'
-  outcomes = {test: _rule(claim, comps, force_effect, test) for test in TESTS}
-  if outcomes['mean'] != outcomes['rank']:
+  outcomes = {test: _rule(claim, comps, force_effect, test) for test in tests}
+  if len(set(outcomes.values())) > 1:
     return 'tests disagree'
-  out = outcomes['mean']
+  out = outcomes[tests[0]]
   if (claim.rule == 'nearly_better' and out == 'confirmed'
-      and all(_call(p, d) == '+' for p, d in ((comps[0].p_holm, comps[0].diff),
-                                               (comps[0].p_rank_holm,
-                                                comps[0].p_better - 0.5)))):
+      and all(call_of(*_test(comps[0], test)) == '+' for test in tests)):
     out += ' (and significant)'
   return out
 
@@ -309,64 +217,38 @@ _OUTCOME_WORDS = {'confirmed': 'meets the claim', 'contradicted': 'goes against 
 
 
 def disagreement(claim: Claim, comps: List[Comparison],
-                 force_effect: Optional[Comparison]) -> str:
+                 force_effect: Optional[Comparison], tests: Sequence[str] = TESTS) -> str:
   """What each test gives under the rule, for a verdict of 'tests disagree'."""
-  outcomes = {test: _rule(claim, comps, force_effect, test) for test in TESTS}
-  return (f'Student\'s t {_OUTCOME_WORDS[outcomes["mean"]]}, Mann–Whitney '
-          f'{_OUTCOME_WORDS[outcomes["rank"]]}')
+  return ', '.join(f'{TEST_NAMES[test]} '
+                   f'{_OUTCOME_WORDS[_rule(claim, comps, force_effect, test)]}'
+                   for test in tests)
+
+
+def claim_verdicts(cond: measures_lib.Condition,
+                   tests: Sequence[str]) -> List[Tuple[str, str]]:
+  """[(claim key, verdict)] of C1, C2 and C4 on one Task 1 / files' hinge condition."""
+  force = compare(cond, 'force', 'none')
+  out = []
+  for claim in CLAIMS:
+    if claim.key not in ('C1', 'C2', 'C4'):
+      continue
+    comps = [compare(cond, claim.x, y) for y in claim.y]
+    if any(c is None for c in comps):
+      out.append((claim.key, 'a level is missing'))
+      continue
+    v = verdict(claim, comps, force, tests)
+    if v == 'tests disagree':
+      v += f' ({disagreement(claim, comps, force, tests)})'
+    out.append((claim.key, v))
+  return out
 
 
 # ---------------------------------------------------------------------------- loading
 
 
-@dataclasses.dataclass
-class Loaded:
-  sweep: Sweep
-  conditions: Dict[str, measures_lib.Condition]
-  manifest: Optional[dict]
-
-
 def load(reference_dir: str, allow_extra: bool = False) -> Dict[str, Loaded]:
-  """The design's sweeps that have finished runs, by directory.
-
-  Each sweep's runs are those `analyze.accepted_runs` accepts (the one rule for a
-  finished run, against the sweep's manifest).
-
-  Args:
-    reference_dir: The directory holding the sweeps.
-    allow_extra: Accept run directories their manifests do not plan.
-
-  Raises:
-    ValueError: ``reference_dir`` is not a directory, or a sweep holds a refused
-      run directory (`analyze.RefusedRuns`).
-  """
-  if not os.path.isdir(reference_dir):
-    raise ValueError(f'{reference_dir} is not a directory; give the directory holding '
-                     'the sweeps (--reference_dir)')
-  out = {}
-  for sweep in DESIGN:
-    path = os.path.join(reference_dir, sweep.directory)
-    if not os.path.isdir(path):
-      continue
-    try:
-      found, manifest, _, _, _ = analyze.accepted_runs(path, allow_extra)
-    except analyze.NoFinishedRuns:
-      continue
-    out[sweep.directory] = Loaded(sweep, {
-        name: measures_lib.load_condition(name, dirs) for name, dirs in found.items()},
-                                  manifest)
-  return out
-
-
-def _main_condition(loaded: Loaded) -> Optional[measures_lib.Condition]:
-  """The sweep's only condition, or the one named after its directory; None for a
-  grid of conditions (the continuum)."""
-  conds = loaded.conditions
-  if loaded.sweep.grid:
-    return None
-  if len(conds) == 1:
-    return next(iter(conds.values()))
-  return conds.get(loaded.sweep.directory)
+  """The study's sweeps (`DESIGN`) that have finished runs (`comparisons.load`)."""
+  return comparisons.load(reference_dir, DESIGN, allow_extra)
 
 
 # ---------------------------------------------------------------------------- sections
@@ -387,7 +269,7 @@ def _claims_section(loaded: Dict[str, Loaded]) -> List[str]:
                      f'{", ".join(claim.y)} | | | | | | | | not run yet |')
         said.append(f'not yet tested on `{directory}` ({why})')
         continue
-      cond = _main_condition(loaded[directory])
+      cond = main_condition(loaded[directory])
       comps = [compare(cond, claim.x, y) for y in claim.y]
       if any(c is None for c in comps):
         lines.append(f'| {claim.key} | `{directory}` | | | | | | | | | a level is missing |')
@@ -400,11 +282,11 @@ def _claims_section(loaded: Dict[str, Loaded]) -> List[str]:
                  f'{c.learned_b}/{c.n_b}; {tables.fmt_p(c.p_fisher)}')
         lines.append(
             f'| {claim.key if i == 0 else ""} | `{directory}` | {c.a} − {c.b} (N '
-            f'{c.n_a}/{c.n_b}) | {_signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
+            f'{c.n_a}/{c.n_b}) | {signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
             f'{tables.fmt(c.hi_rad_s)}] | {tables.fmt(c.g, 2)} | {tables.fmt_p(c.p)} '
             f'({tables.fmt_p(c.p_holm)}) | {tables.fmt_p(c.p_rank)} '
             f'({tables.fmt_p(c.p_rank_holm)}) | {learn} | {tables.fmt(c.power, 2)} | '
-            f'{_count(c.runs_needed)} | {"**" + v + "**" if i == 0 else ""} |')
+            f'{count_text(c.runs_needed)} | {"**" + v + "**" if i == 0 else ""} |')
       why_not = (f' ({disagreement(claim, comps, force)})' if v == 'tests disagree'
                  else '')
       said.append(f'**{v}**{why_not} on `{directory}` ({why}): '
@@ -412,19 +294,13 @@ def _claims_section(loaded: Dict[str, Loaded]) -> List[str]:
     words.append(f'- **{claim.key}** ({claim.text}): ' + '. '.join(said) + '.')
   variants = {d for claim in CLAIMS for d, _ in claim.variants}
   interim = [f'`{d}` has ' + ', '.join(
-      f'{lv} {n}' for lv, n in _finished(l).items()) + f' of its planned '
+      f'{lv} {n}' for lv, n in finished(l).items()) + f' of its planned '
       f'{l.sweep.n_planned} runs per level'
              for d, l in loaded.items()
-             if d in variants and min(_finished(l).values()) < l.sweep.n_planned]
+             if d in variants and min(finished(l).values()) < l.sweep.n_planned]
   if interim:
     words.append('These verdicts are interim: ' + '; '.join(interim) + '.')
   return lines + [''] + words + ['']
-
-
-def _finished(loaded: 'Loaded') -> Dict[str, int]:
-  """Finished runs per planned level (the fewest over the sweep's conditions)."""
-  return {lv: min(len(c.runs.get(lv, [])) for c in loaded.conditions.values())
-          for lv in loaded.sweep.levels}
 
 
 def _reach_section(loaded: Dict[str, Loaded]) -> List[str]:
@@ -432,7 +308,7 @@ def _reach_section(loaded: Dict[str, Loaded]) -> List[str]:
   l = loaded.get('roll_spring')
   if l is None:
     return []
-  cond = _main_condition(l)
+  cond = main_condition(l)
   largest = max(float(np.abs(r.episodes['rotation_rad']).max())
                 for rs in cond.runs.values() for r in rs)
   means = ', '.join(f'{lv} {tables.fmt(cond.timing.rad_per_s(float(v.mean())))}'
@@ -461,7 +337,7 @@ NULL_KINDS_TEXT = {
 
 
 def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
-  mains = {d: _main_condition(l) for d, l in loaded.items()}
+  mains = {d: main_condition(l) for d, l in loaded.items() if d in FIRST_ROUND}
   nulls_of = {d: [lv for lv in cond.values.get(MEASURE, {}) if measures_lib.is_null(lv)]
               for d, cond in mains.items() if cond is not None}
   kinds = sorted({lv.rpartition('_')[2] for lvs in nulls_of.values() for lv in lvs})
@@ -496,7 +372,7 @@ def _control(c: Comparison) -> str:
   """A control pair in brief; its Holm p is the control family's."""
   learn = ('' if c.learned_a is None else
            f', learn {c.learned_a}/{c.n_a} against {c.learned_b}/{c.n_b}')
-  return (f'{c.a} − {c.b} = {_signed(c.rad_s)} rad/s [{tables.fmt(c.lo_rad_s)}, '
+  return (f'{c.a} − {c.b} = {signed(c.rad_s)} rad/s [{tables.fmt(c.lo_rad_s)}, '
           f'{tables.fmt(c.hi_rad_s)}] (Student p = {tables.fmt_p(c.p)}, control '
           f'Holm {tables.fmt_p(c.p_holm)}; Mann–Whitney control Holm '
           f'{tables.fmt_p(c.p_rank_holm)}{learn}; N = {c.n_a}/{c.n_b})')
@@ -528,7 +404,7 @@ def _null_reading(effect: Comparison, vs_real: Comparison, vs_none: Comparison) 
     bound = (f'{real} does worse than {null} by at least {tables.fmt(-vs_real.hi_rad_s)} '
              'rad/s' if vs_real.hi_rad_s < 0 else
              f'what the information adds, {real} − {null}, is below '
-             f'{_signed(vs_real.hi_rad_s)} rad/s')
+             f'{signed(vs_real.hi_rad_s)} rad/s')
     reading = ('the extra inputs, not the information in them, carry the benefit '
                f'({bound} at 95% confidence, Student\'s interval)')
   elif null_helps and real_beats:
@@ -566,7 +442,7 @@ def _continuum_section(loaded: Dict[str, Loaded]) -> List[str]:
     learn = ('' if c.learned_a is None else
              f'{c.learned_a}/{c.n_a}, {c.learned_b}/{c.n_b}')
     lines.append(f'| {k:g} | {tables.fmt(means["none"])} | {tables.fmt(means["force"])} | '
-                 f'{_signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
+                 f'{signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
                  f'{tables.fmt(c.hi_rad_s)}] | {tables.fmt_p(c.p)} | '
                  f'{tables.fmt_p(c.p_rank)} | {learn} | {c.n_a}/{c.n_b} |')
   points = [(k, c) for k, c, _ in points]
@@ -604,8 +480,8 @@ def _trimming_section(loaded: Dict[str, Loaded]) -> List[str]:
            '|---|---|---|---:|---:|']
   any_rows = False
   for directory, l in loaded.items():
-    cond = _main_condition(l)
-    if cond is None:
+    cond = main_condition(l)
+    if cond is None or directory not in FIRST_ROUND:
       continue
     rule = trimming.rule_for(cond.domain, cond.task)
     if rule is None or trimming.MEASURE not in cond.values or l.sweep.preset != 'paper':
@@ -620,37 +496,25 @@ def _trimming_section(loaded: Dict[str, Loaded]) -> List[str]:
   return lines + ([''] if any_rows else ['', 'No sweep to trim yet.', ''])
 
 
-def effect_difference(c1: measures_lib.Condition, c2: measures_lib.Condition,
-                      a: str = 'force', b: str = 'none',
-                      measure: str = MEASURE) -> Dict[str, float]:
-  """(a − b on c1) − (a − b on c2): does the effect differ between two sweeps?
-
-  A contrast of four independent group means with Welch's standard error and
-  Welch–Satterthwaite degrees of freedom; differences in return units.
-  """
-  v1, v2 = c1.values[measure], c2.values[measure]
-  return stats.welch_contrast([v1[a], v1[b], v2[a], v2[b]], [1.0, -1.0, -1.0, 1.0])
-
-
 def _preset_section(loaded: Dict[str, Loaded]) -> List[str]:
   lines = ['## Does the learner preset change the answer?', '']
   if 'roll_damped_modern' not in loaded or 'roll_damped' not in loaded:
     return lines + ['Not run yet (`roll_damped` under `modern`, none and force).', '']
   out, comps, means = [], {}, {}
   for directory in ('roll_damped', 'roll_damped_modern'):
-    cond = _main_condition(loaded[directory])
+    cond = main_condition(loaded[directory])
     preset = loaded[directory].sweep.preset
     comps[preset] = compare(cond, 'force', 'none')
     means[preset] = {lv: cond.timing.rad_per_s(float(v.mean()))
                      for lv, v in cond.values[MEASURE].items() if lv in ('none', 'force')}
     out.append(f'- `{preset}`: none {tables.fmt(means[preset]["none"])}, '
                f'force {tables.fmt(means[preset]["force"])} rad/s; {comps[preset].text()}.')
-  paper, modern = (_main_condition(loaded[d]) for d in ('roll_damped', 'roll_damped_modern'))
+  paper, modern = (main_condition(loaded[d]) for d in ('roll_damped', 'roll_damped_modern'))
   d = effect_difference(paper, modern)
   rad = paper.timing.rad_per_s
   same_sign = (comps['paper'].diff > 0) == (comps['modern'].diff > 0)
   contrast = ('The force effect under `paper` minus the force effect under `modern`: '
-              f'{_signed(rad(d["diff"]))} rad/s [{tables.fmt(rad(d["lo"]))}, '
+              f'{signed(rad(d["diff"]))} rad/s [{tables.fmt(rad(d["lo"]))}, '
               f'{tables.fmt(rad(d["hi"]))}], p = {tables.fmt_p(d["p"])} (Welch contrast '
               f'of the four group means, its interval with its p, {d["df"]:.1f} df). ')
   sizes = ' (N ' + ' and '.join(f'{comps[k].n_a}/{comps[k].n_b} under `{k}`'
@@ -685,13 +549,15 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
   for sweep in DESIGN:
     l = loaded.get(sweep.directory)
     if l is None:
-      lines.append(f'| {sweep.what} | `{sweep.preset}` | {_samples(sweep.samples)} | not '
+      lines.append(f'| {sweep.what} | `{sweep.preset}` | {samples_text(sweep.samples)} | not '
                    f'run yet ({sweep.n_planned} × {", ".join(sweep.levels)}) | | |')
       continue
-    done = ', '.join(f'{lv} {n}' for lv, n in _finished(l).items())
+    done = ', '.join(f'{lv} {n}' for lv, n in finished(l).items())
     if sweep.grid:
-      per = _by_stiffness(l)
-      done = '; '.join(f'stiffness {k:g}: ' + ', '.join(
+      per = _by_stiffness(l) or [(questions.cell_of(c), c) for c in l.conditions.values()]
+      label = (lambda k: f'stiffness {k:g}') if _by_stiffness(l) else (
+          lambda k: f'motor {k[0]}, z {k[1]}')
+      done = '; '.join(f'{label(k)}: ' + ', '.join(
           f'{lv} {len(c.runs.get(lv, []))}' for lv in sweep.levels) for k, c in per)
       if len(per) < sweep.n_conditions:
         done += f'; {sweep.n_conditions - len(per)} of {sweep.n_conditions} not started'
@@ -708,7 +574,7 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
         unrecorded += 1
     if timings and unrecorded:
       timings.append(f'{unrecorded} earlier command{"s" * (unrecorded > 1)} not recorded')
-    lines.append(f'| {sweep.what} | `{sweep.preset}` | {_samples(sweep.samples)} | {done} '
+    lines.append(f'| {sweep.what} | `{sweep.preset}` | {samples_text(sweep.samples)} | {done} '
                  f'({sweep.n_planned}{" per stiffness" if sweep.grid else ""}) | '
                  f'{machine} | {"; ".join(timings) or "not recorded"} |')
   return lines + ['', 'A sweep command\'s wall time and rate are recorded in its '
@@ -741,6 +607,7 @@ def write_report(reference_dir: str, allow_extra: bool = False) -> str:
   lines += _continuum_section(loaded)
   lines += _trimming_section(loaded)
   lines += _preset_section(loaded)
+  lines += questions.sections(loaded, claim_verdicts)
   lines += _sweeps_section(loaded)
   return '\n'.join(lines)
 

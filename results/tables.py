@@ -150,11 +150,7 @@ def too_small(n: int) -> bool:
 def _holm_by_family(rows: List[dict]) -> None:
   """Adds p_<test>_holm to pair rows, adjusting within each family."""
   for fam in ('primary', 'control'):
-    members = [r for r in rows if family(r['level_x'], r['level_y']) == fam]
-    for test in TESTS:
-      adjusted = stats.holm([r[f'p_{test}'] for r in members])
-      for r, p in zip(members, adjusted):
-        r[f'p_{test}_holm'] = float(p)
+    holm([r for r in rows if family(r['level_x'], r['level_y']) == fam])
 
 
 def pair_rows(cond: measures_lib.Condition, measure: str) -> List[dict]:
@@ -162,40 +158,58 @@ def pair_rows(cond: measures_lib.Condition, measure: str) -> List[dict]:
   interval, Mann-Whitney, effect sizes, the runs that learn with Newcombe's interval
   and Fisher's exact test (hand tasks); Holm within each family."""
   values = cond.values[measure]
-  rows = []
-  for x_level, y_level in pairs(values):
-    x, y = values[x_level], values[y_level]
-    diff = float(x.mean() - y.mean())
-    row = {'measure': measure, 'kind': 'pair', 'level_x': x_level,
-           'level_y': y_level, 'n_x': int(x.size), 'n_y': int(y.size),
-           'mean_diff': diff, 'mean_diff_rad': cond.timing.rad(diff),
-           'mean_diff_rad_per_s': cond.timing.rad_per_s(diff)}
-    with warnings.catch_warnings():
-      warnings.simplefilter('ignore', RuntimeWarning)  # constant samples
-      row['student_ci_low'], row['student_ci_high'] = stats.student_ci(x, y)
-    row['welch_ci_low'], row['welch_ci_high'] = stats.welch_ci(x, y)
-    learned_x = measures_lib.learned(cond.timing, x)
-    if learned_x is None:
-      row['p_fisher'] = float('nan')
-    else:
-      kx, ky = int(learned_x.sum()), int(measures_lib.learned(cond.timing, y).sum())
-      row.update({'learned_x': kx, 'learned_y': ky,
-                  'learn_diff': kx / x.size - ky / y.size,
-                  'p_fisher': stats.fisher_exact(kx, x.size, ky, y.size)})
-      row['learn_diff_ci_low'], row['learn_diff_ci_high'] = stats.newcombe_ci(
-          kx, x.size, ky, y.size)
-    if x.size + y.size > 2:
-      with warnings.catch_warnings():
-        warnings.simplefilter('ignore', RuntimeWarning)  # constant samples
-        row.update(stats.compare(x, y))
-    else:
-      row.update({k: float('nan') for k in (
-          't_student', 'p_student', 't_welch', 'p_welch', 'u_mannwhitney',
-          'p_mannwhitney', 'hedges_g')})
-      row['prob_improvement'] = stats.probability_of_improvement(x, y)
-    rows.append(row)
+  rows = [pair_row(values[x_level], values[y_level], cond.timing, x_level, y_level,
+                   measure) for x_level, y_level in pairs(values)]
   _holm_by_family(rows)
   return rows
+
+
+def pair_row(x: np.ndarray, y: np.ndarray, timing: measures_lib.Timing, x_level: str,
+             y_level: str, measure: str) -> dict:
+  """One pair's row of `pair_rows` (without Holm), for any two samples of a measure.
+
+  Args:
+    x, y: one value per run (return units).
+    timing: how returns convert to radians and rad/s.
+    x_level, y_level: the labels of the two samples.
+    measure: the measure's key.
+  """
+  diff = float(x.mean() - y.mean())
+  row = {'measure': measure, 'kind': 'pair', 'level_x': x_level,
+         'level_y': y_level, 'n_x': int(x.size), 'n_y': int(y.size),
+         'mean_diff': diff, 'mean_diff_rad': timing.rad(diff),
+         'mean_diff_rad_per_s': timing.rad_per_s(diff)}
+  with warnings.catch_warnings():
+    warnings.simplefilter('ignore', RuntimeWarning)  # constant samples
+    row['student_ci_low'], row['student_ci_high'] = stats.student_ci(x, y)
+  row['welch_ci_low'], row['welch_ci_high'] = stats.welch_ci(x, y)
+  learned_x = measures_lib.learned(timing, x)
+  if learned_x is None:
+    row['p_fisher'] = float('nan')
+  else:
+    kx, ky = int(learned_x.sum()), int(measures_lib.learned(timing, y).sum())
+    row.update({'learned_x': kx, 'learned_y': ky,
+                'learn_diff': kx / x.size - ky / y.size,
+                'p_fisher': stats.fisher_exact(kx, x.size, ky, y.size)})
+    row['learn_diff_ci_low'], row['learn_diff_ci_high'] = stats.newcombe_ci(
+        kx, x.size, ky, y.size)
+  if x.size + y.size > 2:
+    with warnings.catch_warnings():
+      warnings.simplefilter('ignore', RuntimeWarning)  # constant samples
+      row.update(stats.compare(x, y))
+  else:
+    row.update({k: float('nan') for k in (
+        't_student', 'p_student', 't_welch', 'p_welch', 'u_mannwhitney',
+        'p_mannwhitney', 'hedges_g')})
+    row['prob_improvement'] = stats.probability_of_improvement(x, y)
+  return row
+
+
+def holm(rows: List[dict]) -> None:
+  """Adds p_<test>_holm to pair rows, adjusting across all of them (one family)."""
+  for test in TESTS:
+    for r, p in zip(rows, stats.holm([r[f'p_{test}'] for r in rows])):
+      r[f'p_{test}_holm'] = float(p)
 
 
 def power_rows(cond: measures_lib.Condition, measure: str) -> List[dict]:
@@ -206,25 +220,28 @@ def power_rows(cond: measures_lib.Condition, measure: str) -> List[dict]:
   distribution (`power.t_test_power`).
   """
   values = cond.values[measure]
-  rows = []
-  for x_level, y_level in pairs(values):
-    x, y = values[x_level], values[y_level]
-    row = {'measure': measure, 'kind': 'power', 'level_x': x_level,
-           'level_y': y_level, 'n_x': int(x.size), 'n_y': int(y.size),
-           'mean_diff': float(x.mean() - y.mean())}
-    sd = stats.pooled_std(x, y)
-    row['pooled_std'] = sd
-    if x.size + y.size > 2 and sd > 0:
-      d = abs(row['mean_diff']) / sd
-      row['effect_d'] = d
-      row['power'] = power_lib.t_test_power(d, x.size, y.size, ALPHA)
-      row['runs_needed_exact'], row['runs_needed'] = power_lib.runs_for_power(d, POWER,
-                                                                          ALPHA)
-      d_min = power_lib.detectable_effect(x.size, y.size, POWER, ALPHA)
-      row['detectable_diff'] = d_min * sd
-      row['detectable_diff_rad'] = cond.timing.rad(d_min * sd)
-    rows.append(row)
-  return rows
+  return [power_row(values[x_level], values[y_level], cond.timing, x_level, y_level,
+                    measure) for x_level, y_level in pairs(values)]
+
+
+def power_row(x: np.ndarray, y: np.ndarray, timing: measures_lib.Timing, x_level: str,
+              y_level: str, measure: str) -> dict:
+  """One pair's row of `power_rows`, for any two samples of a measure."""
+  row = {'measure': measure, 'kind': 'power', 'level_x': x_level,
+         'level_y': y_level, 'n_x': int(x.size), 'n_y': int(y.size),
+         'mean_diff': float(x.mean() - y.mean())}
+  sd = stats.pooled_std(x, y)
+  row['pooled_std'] = sd
+  if x.size + y.size > 2 and sd > 0:
+    d = abs(row['mean_diff']) / sd
+    row['effect_d'] = d
+    row['power'] = power_lib.t_test_power(d, x.size, y.size, ALPHA)
+    row['runs_needed_exact'], row['runs_needed'] = power_lib.runs_for_power(d, POWER,
+                                                                        ALPHA)
+    d_min = power_lib.detectable_effect(x.size, y.size, POWER, ALPHA)
+    row['detectable_diff'] = d_min * sd
+    row['detectable_diff_rad'] = timing.rad(d_min * sd)
+  return row
 
 
 def condition_tables(cond: measures_lib.Condition, n_resamples: int,

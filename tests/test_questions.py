@@ -1,0 +1,119 @@
+"""The second round's rules (`results.questions`) and the comparisons they use.
+
+Comparisons of two samples are checked against scipy; the rules on constructed
+comparisons; the sections on the committed reference sweeps.
+"""
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+from results import comparisons
+from results import measures
+from results import questions
+from results import stats
+from results import study
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REFERENCE = os.path.join(REPO, 'results', 'reference')
+TIMING = measures.Timing(dt=0.01, trial_s=10.0, source='test')
+
+
+def test_compare_samples_is_scipys_student_mann_whitney_and_fisher():
+  rng = np.random.RandomState(0)
+  x = np.concatenate([rng.normal(900, 50, 12), rng.normal(0, 5, 13)])  # 12 learn
+  y = np.concatenate([rng.normal(900, 50, 4), rng.normal(0, 5, 21)])   # 4 learn
+  c = comparisons.compare_samples(x, y, TIMING, 'a', 'b')
+  t = scipy_stats.ttest_ind(x, y)
+  ci = t.confidence_interval(0.95)
+  assert c.p == pytest.approx(t.pvalue, rel=1e-12)
+  assert (c.lo, c.hi) == (pytest.approx(ci.low, rel=1e-9), pytest.approx(ci.high, rel=1e-9))
+  assert c.p_rank == pytest.approx(
+      scipy_stats.mannwhitneyu(x, y, alternative='two-sided').pvalue, rel=1e-12)
+  assert (c.learned_a, c.learned_b) == (12, 4)
+  assert c.p_fisher == pytest.approx(
+      scipy_stats.fisher_exact([[12, 13], [4, 21]]).pvalue, rel=1e-12)
+  assert c.rad_s == pytest.approx((x.mean() - y.mean()) * 0.01 / 10.0, rel=1e-12)
+  # Holm over a list: the family's adjusted values, each test on its own.
+  others = [comparisons.compare_samples(x + s, y, TIMING, 'a', 'b') for s in (0, 40, 80)]
+  raw = [o.p for o in others]
+  comparisons.holm(others)
+  np.testing.assert_allclose([o.p_holm for o in others], stats.holm(raw))
+  assert all(o.p_fisher_holm >= o.p_fisher for o in others)
+
+
+def _c(diff, p_holm, p_rank_holm, p_better, learned=(5, 5), p_fisher_holm=1.0, n=30):
+  return comparisons.Comparison(
+      a='x', b='y', n_a=n, n_b=n, diff=diff, lo=diff - 1, hi=diff + 1, rad_s=diff,
+      lo_rad_s=0.0, hi_rad_s=0.0, g=0.1, p=p_holm, p_holm=p_holm, power=0.5,
+      runs_needed=50, p_better=p_better, p_rank=p_rank_holm, p_rank_holm=p_rank_holm,
+      learned_a=learned[0], learned_b=learned[1], p_fisher=p_fisher_holm,
+      p_fisher_holm=p_fisher_holm)
+
+
+def test_a_factorial_contrast_carries_the_effect_only_when_both_tests_agree():
+  effect = _c(50.0, 0.3, 0.06, 0.6)   # force − none: positive, not significant
+  assert questions.carries(_c(80.0, 0.01, 0.02, 0.7), effect) == 'carries the effect'
+  assert questions.carries(_c(-80.0, 0.01, 0.02, 0.3), effect) == (
+      'differs, against the effect\'s sign')
+  assert questions.carries(_c(80.0, 0.01, 0.4, 0.55), effect) == 'tests disagree'
+  fisher_only = _c(20.0, 0.4, 0.3, 0.55, learned=(12, 3), p_fisher_holm=0.01)
+  assert questions.carries(fisher_only, effect) == (
+      'no difference called (Fisher alone below 0.05: nothing named)')
+  assert questions.carries(_c(80.0, 0.01, 0.02, 0.7, n=20), effect).startswith(
+      'too few runs')
+
+
+def test_q4_verdicts_need_fisher_student_and_mann_whitney_to_agree():
+  c1 = study.CLAIMS[0]
+  learns_more = _c(50.0, 0.3, 0.2, 0.6, learned=(15, 4), p_fisher_holm=0.004)
+  tests = ('learn', 'mean', 'rank')
+  assert study.verdict(c1, [learns_more], learns_more, tests) == 'tests disagree'
+  assert study.disagreement(c1, [learns_more], learns_more, tests) == (
+      'Fisher (learn fraction) meets the claim, Student\'s t shows neither, '
+      'Mann–Whitney shows neither')
+  # Without the learn test the same comparison is simply not confirmed.
+  assert study.verdict(c1, [learns_more], learns_more) == 'not confirmed'
+  all_three = _c(90.0, 0.01, 0.01, 0.75, learned=(15, 4), p_fisher_holm=0.004)
+  assert study.verdict(c1, [all_three], all_three, tests) == 'confirmed'
+  assert questions.learn_call(all_three) == '+'
+  assert questions.learn_call(dataclasses.replace(all_three, p_fisher_holm=0.2)) == '0'
+
+
+def test_q2_uses_information_needs_null_and_shift_positive():
+  yes = {'real - null': dict(diff=1.0, p=0.01), 'real - shift': dict(diff=2.0, p=0.03),
+         'real - zeros': dict(diff=3.0, p=0.001)}
+  assert questions.uses_information(yes) is True
+  assert questions.uses_information(dict(yes, **{'real - shift': dict(diff=2.0, p=0.2)})) \
+      is False
+  assert questions.uses_information({}) is None
+
+
+@pytest.fixture(scope='module')
+def loaded():
+  return study.load(REFERENCE)
+
+
+def test_q3_steps_are_the_committed_runs_compared_as_samples(loaded):
+  steps = questions.q3_steps(loaded)
+  names = [(c.a, c.b) for _, c in steps]
+  assert ('touch_null', 'touch_zeros') in names and ('force', 'force_shift') in names
+  roll = comparisons.main_condition(loaded['roll']).values[comparisons.MEASURE]
+  nulls = comparisons.main_condition(loaded['roll_nulls']).values[comparisons.MEASURE]
+  what, c = next(s for s in steps if (s[1].a, s[1].b) == ('touch_null', 'touch_zeros'))
+  assert what == 'marginal and scale, no time structure'
+  assert c.p == pytest.approx(
+      scipy_stats.ttest_ind(roll['touch_null'], nulls['touch_zeros']).pvalue, rel=1e-12)
+  np.testing.assert_allclose([c.p_holm for _, c in steps],
+                             stats.holm([c.p for _, c in steps]))
+
+
+def test_the_second_round_sections_state_their_rules_and_what_is_not_run(loaded):
+  text = '\n'.join(questions.sections(loaded, study.claim_verdicts))
+  for key, rule in questions.RULES.items():
+    assert f'### {key}.' in text and rule in text
+  for directory in {s.directory for s in questions.SWEEPS} - set(loaded):
+    assert directory in text or 'not run yet' in text.lower()
