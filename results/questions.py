@@ -111,7 +111,7 @@ def cell_of(cond: measures_lib.Condition) -> Tuple[str, str]:
   kw = cond.task_kwargs
   motor = kw.get('palm_motor', 'live')
   return ('none' if motor in (None, 'none') else str(motor),
-          tables.fmt(float(kw.get('ball_z_damping_ratio', 1.0))))
+          f'{float(kw.get("ball_z_damping_ratio", 1.0)):g}')
 
 
 def factorial(l: Loaded) -> List[Tuple[Comparison, str]]:

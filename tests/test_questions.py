@@ -117,3 +117,14 @@ def test_the_second_round_sections_state_their_rules_and_what_is_not_run(loaded)
     assert f'### {key}.' in text and rule in text
   for directory in {s.directory for s in questions.SWEEPS} - set(loaded):
     assert directory in text or 'not run yet' in text.lower()
+
+
+def test_the_factorial_has_its_six_contrasts(loaded):
+  if 'roll_authors_factorial' not in loaded:
+    pytest.skip('the factorial sweep is not committed')
+  l = loaded['roll_authors_factorial']
+  assert sorted(questions.cell_of(c) for c in l.conditions.values()) == sorted(
+      (m, z) for m in ('live', 'none', 'dead') for z in ('1', '2.5'))
+  got = questions.factorial(l)
+  assert [what for _, what in got] == [w for _, _, w in questions.FACTORIAL_CONTRASTS]
+  assert all(c.n_a == c.n_b == 20 for c, _ in got)
