@@ -8,6 +8,10 @@ Q3  What carries the null effect on the fully observed `roll`: the input dimensi
 Q4  The files' hinge at the budget of the authors' scripts, with the fraction of runs
     that learn as the primary comparison.
 
+The sweeps planned at 20 runs per level run 21: no comparison is called below 21 runs
+per level (`tables.MIN_RUNS`, where Student's t holds its nominal level on this study's
+bimodal outcome).
+
 `results.study` writes each question's section into the study's REPORT.md from the
 committed sweeps of `SWEEPS` (a sweep not run yet is reported as such, with its rule).
 """
@@ -29,14 +33,14 @@ _REAL = ('touch', 'force')
 
 SWEEPS = (
     Sweep('roll_authors_factorial', 'Q1: `roll_authors`, the none level (v0 physics) with '
-          'palm_motor live / none / dead × ball_z_damping_ratio 1 / 2.5', ('none',), 20,
+          'palm_motor live / none / dead × ball_z_damping_ratio 1 / 2.5', ('none',), 21,
           100_000, n_conditions=6),
     Sweep('roll_authors_5e5', 'Q1: `roll_authors` at the authors\' script budget',
-          ('none', 'touch', 'force'), 20, 500_000),
+          ('none', 'touch', 'force'), 21, 500_000),
     Sweep('roll_hidden_ball', 'Q2: `roll` with the ball hidden (`ball_observables=none`)',
           ('none', 'touch', 'force', 'touch_null', 'force_null'), 50, 100_000),
     Sweep('roll_damped_hidden_ball_5e5', 'Q2: `roll_damped` with the ball hidden, at 5e5',
-          ('none', 'touch', 'force'), 20, 500_000),
+          ('none', 'touch', 'force'), 21, 500_000),
     Sweep('roll_nulls', 'Q3: `roll` with the shift and zeros nulls',
           ('touch_shift', 'force_shift', 'touch_zeros', 'force_zeros'), 50, 100_000),
     Sweep('roll_scaled', f'Q3: `roll` with `tactile_scale={SCALE:g}`', _REAL, 50, 100_000),
