@@ -97,7 +97,15 @@ def flatten_observation(obs, keys: Sequence[KeyPath], out: Optional[np.ndarray] 
   return np.concatenate(arrays, axis=None, out=out, casting='same_kind')
 
 
-def _observation_signature(observation_spec) -> List[Tuple[str, List[int]]]:
+def observation_signature(observation_spec) -> List[Tuple[str, List[int]]]:
+  """The (name, shape) of each entry of an observation spec, in spec order.
+
+  Args:
+    observation_spec: as for ``observation_keys``.
+
+  Returns:
+    A list of (name, shape): 'a/b' names a nested key, '' a bare-array spec.
+  """
   keys = observation_keys(observation_spec)
   sig = []
   for k in keys:
@@ -147,7 +155,17 @@ def check_env(env) -> Tuple[Tuple[KeyPath, ...], Dict[str, Any]]:
   return observation_keys(env.observation_spec()), _action_signature(spec)
 
 
-def _spec_differences(a_obs, a_act, b_obs, b_act) -> List[str]:
+def spec_differences(a_obs, a_act, b_obs, b_act) -> List[str]:
+  """What differs between two (observation signature, action signature) pairs.
+
+  Args:
+    a_obs, b_obs: observation signatures (``observation_signature``).
+    a_act, b_act: action signatures (the second value ``check_env`` returns).
+
+  Returns:
+    One message per difference (observation keys and shapes; action shape,
+    minimum, maximum); empty when they agree.
+  """
   diffs = []
   if [tuple(x) for x in a_obs] != [tuple(x) for x in b_obs]:
     diffs.append(f'observation spec (key, shape) {[tuple(x) for x in a_obs]} != '

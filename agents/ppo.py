@@ -64,8 +64,8 @@ from agents.config import PPOConfig
 from agents.config import PRESETS
 from agents.envspec import KeyPath  # pylint: disable=unused-import
 from agents.envspec import check_env as _check_env
-from agents.envspec import _observation_signature
-from agents.envspec import _spec_differences
+from agents.envspec import observation_signature
+from agents.envspec import spec_differences
 from agents.envspec import flatten_observation
 from agents.envspec import nonfinite_keys
 from agents.envspec import observation_keys
@@ -610,10 +610,10 @@ def _check_envs(envs, seeds, total_steps):
   if int(total_steps) < 1:
     raise ValueError(f'total_steps must be >= 1, got {total_steps}')
   keys, act_sig = _check_env(envs[0])
-  obs_sig = _observation_signature(envs[0].observation_spec())
+  obs_sig = observation_signature(envs[0].observation_spec())
   for j, e in enumerate(envs[1:], 1):
     _, a_j = _check_env(e)
-    diffs = _spec_differences(obs_sig, act_sig, _observation_signature(e.observation_spec()), a_j)
+    diffs = spec_differences(obs_sig, act_sig, observation_signature(e.observation_spec()), a_j)
     if diffs:
       raise ValueError(f'envs[{j}] spec differs from envs[0]: ' + '; '.join(diffs))
   return keys, obs_sig, act_sig
@@ -832,8 +832,8 @@ class Agent:
   def check_env(self, env) -> None:
     """Raises ValueError naming what differs if ``env``'s specs differ from training."""
     _, act_sig = _check_env(env)
-    diffs = _spec_differences(self.observation_signature, self.action_signature,
-                              _observation_signature(env.observation_spec()), act_sig)
+    diffs = spec_differences(self.observation_signature, self.action_signature,
+                              observation_signature(env.observation_spec()), act_sig)
     if diffs:
       raise ValueError('env spec differs from the one the agent was trained on: '
                        + '; '.join(diffs))
@@ -896,7 +896,7 @@ class BatchedPolicy:
     for j, a in enumerate(agents[1:], 1):
       if a.config != first.config:
         raise ValueError(f'agents[{j}] has another config than agents[0]')
-      diffs = _spec_differences(first.observation_signature, first.action_signature,
+      diffs = spec_differences(first.observation_signature, first.action_signature,
                                 a.observation_signature, a.action_signature)
       if a.observation_keys != first.observation_keys:
         diffs.append('observation keys differ')
