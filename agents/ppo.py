@@ -1,13 +1,15 @@
 """A hand-written PyTorch PPO for any ``dm_env`` environment, batched over seeds.
 
-The file reads top to bottom like CleanRL's ``ppo_continuous_action.py``: the
-networks, the observation normaliser, GAE, the training loop (rollout,
-advantages, update), the trained ``Agent`` and save/load. The config
-(``PPOConfig`` and its presets, ``agents/config.py``) and the dm_env boundary
-(observation keys, flattening, spec checks, ``agents/envspec.py``) are torch-free
-modules, re-exported here, so that the experiment driver checks a sweep's flags
-and envs without importing torch. Every choice, with its stable-baselines source
-line, is in ``docs/ppo.md``.
+The file reads top to bottom like CleanRL's ``ppo_continuous_action.py``: GAE,
+then the training loop (rollout, advantages, loss, update) and ``train``. The
+batched networks, the hand-written Adam, the Gaussian and the observation
+normaliser are in ``agents/networks.py``; the trained ``Agent`` and save/load
+follow the loop here.
+The config (``PPOConfig`` and its presets, ``agents/config.py``) and the dm_env
+boundary (observation keys, flattening, spec checks, ``agents/envspec.py``) are
+torch-free modules, re-exported here, so that the experiment driver checks a
+sweep's flags and envs without importing torch. Every choice, with its
+stable-baselines source line, is in ``docs/ppo.md``.
 
 Presets
     ``paper`` is stable-baselines (v2) PPO1 with
@@ -48,275 +50,29 @@ import dataclasses
 import hashlib
 import io
 import json
-import math
 import pickle
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence
-
 import warnings
 
 import numpy as np
 import torch
 
 from agents import atomic
+from agents import envspec
+from agents import networks
 # Re-exported (ppo.PPOConfig, ppo.flatten_observation, ...): torch-free modules.
 from agents.config import PPOConfig
-from agents.config import PRESETS
+from agents.config import PRESETS  # pylint: disable=unused-import
 from agents.envspec import KeyPath  # pylint: disable=unused-import
-from agents.envspec import check_env as _check_env
-from agents.envspec import observation_signature
-from agents.envspec import spec_differences
 from agents.envspec import flatten_observation
-from agents.envspec import nonfinite_keys
-from agents.envspec import observation_keys
-
-# --------------------------------------------------------------------------------------
-# Networks: flat per-member parameter rows, layers are (N, in, out) views
-# --------------------------------------------------------------------------------------
-
-_PAD = 64  # each member's row is padded to a multiple of this many floats (SIMD-neutral)
-
-
-class _Layout:
-  """Where each tensor of one member lives inside its flat parameter row."""
-
-  def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]):
-    self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
-    self.entries = []  # (name, offset, shape)
-    offset = 0
-    # Output heads are at least 2 wide: torch's bmm takes a different kernel for a
-    # width-1 output when the batch is 1, which would break batched == solo. The
-    # padding columns start at 0, get exactly zero gradient and so stay 0.
-    self.head_width = {'pi': max(act_dim, 2), 'vf': 2}
-    self.out_dim = {'pi': act_dim, 'vf': 1}
-    for net in ('pi', 'vf'):
-      sizes = (obs_dim,) + self.hidden + (self.head_width[net],)
-      for j in range(len(sizes) - 1):
-        for kind, shape in (('w', (sizes[j], sizes[j + 1])), ('b', (1, sizes[j + 1]))):
-          self.entries.append((f'{net}{j}{kind}', offset, shape))
-          offset += _ceil_to(shape[0] * shape[1], _PAD)
-    self.entries.append(('log_std', offset, (act_dim,)))
-    offset += _ceil_to(act_dim, _PAD)
-    self.size = offset
-    self.n_layers = len(self.hidden) + 1
-
-  def views(self, flat: torch.Tensor) -> Dict[str, torch.Tensor]:
-    """Views of a (N, size) buffer as (N, *shape) tensors."""
-    n = flat.shape[0]
-    return {name: flat[:, off:off + int(np.prod(shape))].view((n,) + shape)
-            for name, off, shape in self.entries}
-
-
-def _ceil_to(x: int, m: int) -> int:
-  return -(-x // m) * m
-
-
-class _Params:
-  """Leaf tensors (views into ``flat``) with their grads as views into ``grad``."""
-
-  def __init__(self, layout: _Layout, flat: torch.Tensor, with_grad: bool):
-    self.layout, self.flat = layout, flat
-    self.t = {k: v.detach() for k, v in layout.views(flat).items()}
-    self.grad = None
-    if with_grad:
-      self.grad = torch.zeros_like(flat)
-      grads = layout.views(self.grad)
-      for k, v in self.t.items():
-        v.requires_grad_(True)
-        v.grad = grads[k]  # autograd accumulates in place into the flat grad buffer
-      self.flat.grad = self.grad
-
-  def layers(self, net: str):
-    return [(self.t[f'{net}{j}w'], self.t[f'{net}{j}b']) for j in range(self.layout.n_layers)]
-
-
-class _Adam:
-  """PPO1's MpiAdam on one flat (N, P) buffer: elementwise, so per member independent.
-
-  step = -lr * sqrt(1 - b2^t) / (1 - b1^t) * m / (sqrt(v) + eps), exactly as
-  stable-baselines' ``common/mpi_adam.py`` (epsilon inside the bias correction;
-  ``torch.optim.Adam`` adds it after the correction). Hand-written because
-  torch.optim's per-call Python overhead (~150 us) exceeds the arithmetic.
-  """
-
-  def __init__(self, flat: torch.Tensor, eps: float, beta1: float = 0.9,
-               beta2: float = 0.999):
-    self.flat, self.eps, self.beta1, self.beta2 = flat, eps, beta1, beta2
-    self.m = torch.zeros_like(flat)
-    self.v = torch.zeros_like(flat)
-    self.t = 0
-
-  @torch.no_grad()
-  def step(self, lr: float) -> None:
-    g = self.flat.grad
-    self.t += 1
-    a = lr * math.sqrt(1.0 - self.beta2 ** self.t) / (1.0 - self.beta1 ** self.t)
-    self.m.mul_(self.beta1).add_(g, alpha=1.0 - self.beta1)
-    self.v.mul_(self.beta2).addcmul_(g, g, value=1.0 - self.beta2)
-    self.flat.addcdiv_(self.m, self.v.sqrt().add_(self.eps), value=-a)
-
-
-def _init_member(layout: _Layout, row: torch.Tensor, cfg: PPOConfig,
-                 generator: torch.Generator) -> None:
-  """Initialises one member's row (1, size) from its generator.
-
-  Orthogonal weights as stable-baselines' ``ortho_init`` (hidden gain
-  ``hidden_init_gain``, heads ``policy_init_gain`` / ``value_init_gain``), zero
-  biases, log-std ``log_std_init``. ``torch.nn.init.orthogonal_`` (QR) draws from
-  the same distribution as ``ortho_init`` (SVD of a Gaussian), not the same numbers.
-  """
-  views = layout.views(row)
-  with torch.no_grad():
-    for net, head_gain in (('pi', cfg.policy_init_gain), ('vf', cfg.value_init_gain)):
-      for j in range(layout.n_layers):
-        w = views[f'{net}{j}w'][0]  # (in, out)
-        gain = head_gain if j == layout.n_layers - 1 else cfg.hidden_init_gain
-        out = layout.out_dim[net] if j == layout.n_layers - 1 else w.shape[1]
-        t = torch.empty(out, w.shape[0])  # nn.Linear's (out, in) convention
-        torch.nn.init.orthogonal_(t, gain=gain, generator=generator)
-        w.zero_()
-        w[:, :out].copy_(t.T)
-        views[f'{net}{j}b'].zero_()
-    views['log_std'].fill_(cfg.log_std_init)
-
-
-def _mlp(x: torch.Tensor, layers) -> torch.Tensor:
-  """Batched tanh MLP: x (N, B, in) -> (N, B, out)."""
-  for w, b in layers[:-1]:
-    x = torch.tanh(torch.baddbmm(b, x, w))
-  w, b = layers[-1]
-  return torch.baddbmm(b, x, w)
-
-
-def _policy_mean(x: torch.Tensor, pi_layers, act_dim: int) -> torch.Tensor:
-  """Mean action in [-1, 1] space: (N, B, D) -> (N, B, A)."""
-  return _mlp(x, pi_layers)[..., :act_dim]
-
-
-def _value(x: torch.Tensor, vf_layers) -> torch.Tensor:
-  """Value estimate: (N, B, D) -> (N, B)."""
-  return _mlp(x, vf_layers)[..., 0]
-
-
-
-
-# The ufunc behind np.clip for float arrays with both bounds (numpy's _methods._clip
-# calls exactly this), without np.clip's two Python wrappers (~15 us a call here).
-# np.clip (the public wrapper of the same ufunc, so the same results) where
-# numpy's private module layout is not the expected one.
-_clip = getattr(getattr(getattr(np, '_core', None), 'umath', None), 'clip', np.clip)  # pylint: disable=protected-access
-
-
-def _to_env_action(u: np.ndarray, cfg: PPOConfig, low: np.ndarray,
-                   high: np.ndarray) -> np.ndarray:
-  """The env action for Gaussian samples ``u`` (..., A).
-
-  'clip' (PPO1, ``common/runners.py``): ``clip(u, low, high)``. 'affine':
-  ``u`` clipped to [-1, 1] and mapped onto [low, high].
-  """
-  if cfg.action_map == 'clip':
-    return _clip(u, low, high)
-  return low + (_clip(u, -1.0, 1.0) + 1.0) * (0.5 * (high - low))
-
-
-_LOG_2PI = math.log(2.0 * math.pi)
+from agents.envspec import nonfinite_keys  # pylint: disable=unused-import
+from agents.envspec import observation_keys  # pylint: disable=unused-import
 
 # Leaves are strided views into the flat buffer, so autograd notes (once) that their
 # grads do not have "its" preferred layout; that is intended (grads accumulate in place
 # into the flat grad buffer), so silence that one message.
 warnings.filterwarnings('ignore', message='grad and param do not obey the gradient layout')
-
-
-def _gaussian_log_prob(actions, mean, log_std):
-  """Diagonal Gaussian log-density summed over the last axis (no torch.distributions)."""
-  z = (actions - mean) * torch.exp(-log_std)
-  return -0.5 * (z * z).sum(-1) - log_std.sum(-1) - 0.5 * _LOG_2PI * actions.shape[-1]
-
-
-def _gaussian_entropy(log_std):
-  """Entropy of a diagonal Gaussian, summed over the last axis."""
-  return log_std.sum(-1) + 0.5 * (1.0 + _LOG_2PI) * log_std.shape[-1]
-
-
-def ppo_loss(pi_layers, vf_layers, log_std, obs, actions, advantages, returns, old_log_prob,
-             clip: float, entropy_coef: float, value_coef: float):
-  """PPO1's per-member loss on one minibatch (all tensors batched over members).
-
-  loss_i = -mean(min(r A, clip(r, 1 - c, 1 + c) A)) - entropy_coef * H
-           + value_coef * mean((V - R)^2),   r = exp(log pi(a|s) - log pi_old(a|s)).
-
-  Args:
-    pi_layers, vf_layers: [(W (N, in, out), b (N, 1, out)), ...] of the two MLPs.
-    log_std: (N, A) state-independent log-std.
-    obs: (N, B, D) network inputs; actions: (N, B, A) unclipped samples.
-    advantages, returns, old_log_prob: (N, B).
-    clip: clip range c. entropy_coef, value_coef: loss coefficients.
-
-  Returns:
-    (loss (N,), policy_loss (N,), value_loss (N,), entropy (N,), ratio (N, B),
-    log_ratio (N, B)); sum ``loss`` over members before ``backward``.
-  """
-  mean = _policy_mean(obs, pi_layers, actions.shape[-1])
-  logp = _gaussian_log_prob(actions, mean, log_std.unsqueeze(1))
-  logratio = logp - old_log_prob
-  ratio = torch.exp(logratio)
-  policy_loss = -torch.min(ratio * advantages,
-                           ratio.clamp(1.0 - clip, 1.0 + clip) * advantages).mean(1)
-  v = _value(obs, vf_layers)
-  value_loss = (v - returns).square().mean(1)
-  entropy = _gaussian_entropy(log_std)
-  loss = policy_loss - entropy_coef * entropy + value_coef * value_loss
-  return loss, policy_loss, value_loss, entropy, ratio, logratio
-
-
-# --------------------------------------------------------------------------------------
-# Observation normaliser
-# --------------------------------------------------------------------------------------
-
-
-class ObsNormalizer:
-  """SB3 VecNormalize's observation filter, one per member (float64 statistics).
-
-  ``update`` merges one observation per member into a running mean and variance
-  (the parallel algorithm of SB3's ``RunningMeanStd``: mean 0, variance 1 and count
-  1e-4 before any data); ``normalize`` returns
-  ``clip((x - mean) / sqrt(var + 1e-8), -clip, clip)`` as float32.
-  """
-
-  def __init__(self, n: int, dim: int, clip: float, count_eps: float = 1e-4,
-               var_eps: float = 1e-8):
-    self.mean = np.zeros((n, dim))
-    self.var = np.ones((n, dim))
-    self.count = np.full((n, 1), count_eps)
-    self.clip, self.var_eps = float(clip), float(var_eps)
-
-  def update(self, x: np.ndarray) -> None:
-    """Merges x, shape (N, dim): one observation per member."""
-    delta = x.astype(np.float64) - self.mean
-    total = self.count + 1.0
-    self.mean = self.mean + delta / total
-    self.var = (self.var * self.count + np.square(delta) * self.count / total) / total
-    self.count = total
-
-  def normalize(self, x: np.ndarray) -> np.ndarray:
-    """x: (..., N, dim) -> float32, same shape."""
-    z = (x - self.mean) / np.sqrt(self.var + self.var_eps)
-    return np.clip(z, -self.clip, self.clip).astype(np.float32)
-
-  def state(self, i: int) -> Dict[str, Any]:
-    """Member i's statistics (copies)."""
-    return dict(mean=self.mean[i].copy(), var=self.var[i].copy(),
-                count=float(self.count[i, 0]))
-
-  @classmethod
-  def from_state(cls, state: Dict[str, Any], clip: float) -> 'ObsNormalizer':
-    """A one-member normaliser with the statistics of ``state``."""
-    mean = np.asarray(state['mean'], np.float64)
-    norm = cls(1, mean.shape[0], clip)
-    norm.mean[0], norm.var[0] = mean, np.asarray(state['var'], np.float64)
-    norm.count[0, 0] = float(state['count'])
-    return norm
-
 
 # --------------------------------------------------------------------------------------
 # GAE
@@ -391,31 +147,6 @@ class Batch:
   terminals: np.ndarray  # (T, N) bool: LAST with discount 0
 
 
-class _Net:
-  """One batch of members' networks, parameters and optimiser."""
-
-  def __init__(self, layout: _Layout, cfg: PPOConfig, gens: List[torch.Generator]):
-    n = len(gens)
-    self.layout, self.act_dim = layout, layout.act_dim
-    self.params = _Params(layout, torch.zeros(n, layout.size), with_grad=True)
-    for i in range(n):
-      _init_member(layout, self.params.flat[i:i + 1], cfg, gens[i])
-    self.pi, self.vf = self.params.layers('pi'), self.params.layers('vf')
-    self.log_std = self.params.t['log_std']  # (N, A)
-    self.adam = _Adam(self.params.flat, cfg.adam_eps)
-
-  def policy_mean(self, x: torch.Tensor) -> torch.Tensor:
-    return _policy_mean(x, self.pi, self.act_dim)
-
-  def values(self, x: np.ndarray) -> np.ndarray:
-    """V of time-major inputs (T, N, D) -> (T, N), computed member-major."""
-    # Member-major contiguous copies: each member's rows are reduced in the same
-    # order whatever N is (a strided layout would change the summation order).
-    with torch.no_grad():
-      xm = torch.from_numpy(np.ascontiguousarray(x.transpose(1, 0, 2)))
-      return _value(xm, self.vf).T.numpy()
-
-
 class _Envs:
   """The member envs and what carries over from one rollout to the next."""
 
@@ -432,7 +163,7 @@ class _Envs:
       flatten_observation(ts.observation, keys, out=self.obs[i])
     self.normalizer = None
     if cfg.normalize_observations:
-      self.normalizer = ObsNormalizer(n, self.obs_dim, cfg.obs_clip)
+      self.normalizer = networks.ObsNormalizer(n, self.obs_dim, cfg.obs_clip)
       self.normalizer.update(self.obs)  # VecNormalize.reset updates with the first obs
     self.inputs = self.network_input(self.obs)  # network input of the current observations
     self.carried_action = None  # PPO1: first action of the next batch, drawn before the update
@@ -445,7 +176,7 @@ class _Envs:
     return raw.copy() if self.normalizer is None else self.normalizer.normalize(raw)
 
 
-def _rollout(envs: _Envs, net: _Net, gens, t_len: int, steps_done: int, start: float,
+def _rollout(envs: _Envs, net: networks.Net, gens, t_len: int, steps_done: int, start: float,
              on_episode) -> Batch:
   """Steps every member's env ``t_len`` times with the current policy."""
   n, d, a_dim = len(envs.envs), envs.obs_dim, net.act_dim
@@ -474,7 +205,7 @@ def _rollout(envs: _Envs, net: _Net, gens, t_len: int, steps_done: int, start: f
     else:
       a, b.noise[t] = sample(b.inputs[t], noise[t]), noise[t]
     b.actions[t] = a
-    env_a = _to_env_action(a.astype(np.float64), cfg, envs.low, envs.high)
+    env_a = networks.to_env_action(a.astype(np.float64), cfg, envs.low, envs.high)
     rewards, resets = b.rewards[t], []
     for i, env in members:
       ts = env.step(env_a[i].reshape(act_shape))
@@ -507,7 +238,7 @@ def _rollout(envs: _Envs, net: _Net, gens, t_len: int, steps_done: int, start: f
   return b
 
 
-def _advantages(net: _Net, b: Batch, cfg: PPOConfig):
+def _advantages(net: networks.Net, b: Batch, cfg: PPOConfig):
   """(values, advantages, returns), each (T, N), from the rollout's parameters."""
   values = net.values(b.inputs)
   next_values = net.values(b.next_inputs)
@@ -517,12 +248,43 @@ def _advantages(net: _Net, b: Batch, cfg: PPOConfig):
   return values, adv, ret
 
 
+def ppo_loss(pi_layers, vf_layers, log_std, obs, actions, advantages, returns, old_log_prob,
+             clip: float, entropy_coef: float, value_coef: float):
+  """PPO1's per-member loss on one minibatch (all tensors batched over members).
+
+  loss_i = -mean(min(r A, clip(r, 1 - c, 1 + c) A)) - entropy_coef * H
+           + value_coef * mean((V - R)^2),   r = exp(log pi(a|s) - log pi_old(a|s)).
+
+  Args:
+    pi_layers, vf_layers: [(W (N, in, out), b (N, 1, out)), ...] of the two MLPs.
+    log_std: (N, A) state-independent log-std.
+    obs: (N, B, D) network inputs; actions: (N, B, A) unclipped samples.
+    advantages, returns, old_log_prob: (N, B).
+    clip: clip range c. entropy_coef, value_coef: loss coefficients.
+
+  Returns:
+    (loss (N,), policy_loss (N,), value_loss (N,), entropy (N,), ratio (N, B),
+    log_ratio (N, B)); sum ``loss`` over members before ``backward``.
+  """
+  mean = networks.policy_mean(obs, pi_layers, actions.shape[-1])
+  logp = networks.gaussian_log_prob(actions, mean, log_std.unsqueeze(1))
+  logratio = logp - old_log_prob
+  ratio = torch.exp(logratio)
+  policy_loss = -torch.min(ratio * advantages,
+                           ratio.clamp(1.0 - clip, 1.0 + clip) * advantages).mean(1)
+  v = networks.value(obs, vf_layers)
+  value_loss = (v - returns).square().mean(1)
+  entropy = networks.gaussian_entropy(log_std)
+  loss = policy_loss - entropy_coef * entropy + value_coef * value_loss
+  return loss, policy_loss, value_loss, entropy, ratio, logratio
+
+
 def _standardize(x: torch.Tensor, eps: float, correction: int) -> torch.Tensor:
   """Per member (rows): (x - mean) / (std + eps)."""
   return (x - x.mean(1, keepdim=True)) / (x.std(1, correction=correction, keepdim=True) + eps)
 
 
-def _update(net: _Net, gens, b: Batch, adv: np.ndarray, ret: np.ndarray, lr: float,
+def _update(net: networks.Net, gens, b: Batch, adv: np.ndarray, ret: np.ndarray, lr: float,
             clip: float, cfg: PPOConfig, update: int) -> torch.Tensor:
   """``cfg.epochs`` epochs of shuffled minibatches; returns mean stats (5, N)."""
   t_len = adv.shape[0]
@@ -536,7 +298,7 @@ def _update(net: _Net, gens, b: Batch, adv: np.ndarray, ret: np.ndarray, lr: flo
   if cfg.advantage_norm == 'batch':  # PPO1: numpy std (no Bessel correction)
     adv_t = _standardize(adv_t, cfg.advantage_eps, correction=0)
   with torch.no_grad():  # PPO1's assign_old_eq_new: the ratio starts at 1
-    old_logp = _gaussian_log_prob(act, net.policy_mean(obs), net.log_std.unsqueeze(1))
+    old_logp = networks.gaussian_log_prob(act, net.policy_mean(obs), net.log_std.unsqueeze(1))
   # One (N, T, F) table per batch, permuted once per epoch; minibatches are slices.
   table = torch.cat([obs, act, adv_t[..., None], ret_t[..., None], old_logp[..., None]], 2)
   d, a_end = obs.shape[2], obs.shape[2] + act.shape[2]
@@ -609,11 +371,12 @@ def _check_envs(envs, seeds, total_steps):
     raise ValueError('each member needs its own env instance (the same object appears twice)')
   if int(total_steps) < 1:
     raise ValueError(f'total_steps must be >= 1, got {total_steps}')
-  keys, act_sig = _check_env(envs[0])
-  obs_sig = observation_signature(envs[0].observation_spec())
+  keys, act_sig = envspec.check_env(envs[0])
+  obs_sig = envspec.observation_signature(envs[0].observation_spec())
   for j, e in enumerate(envs[1:], 1):
-    _, a_j = _check_env(e)
-    diffs = spec_differences(obs_sig, act_sig, observation_signature(e.observation_spec()), a_j)
+    _, a_j = envspec.check_env(e)
+    diffs = envspec.spec_differences(obs_sig, act_sig,
+                                     envspec.observation_signature(e.observation_spec()), a_j)
     if diffs:
       raise ValueError(f'envs[{j}] spec differs from envs[0]: ' + '; '.join(diffs))
   return keys, obs_sig, act_sig
@@ -665,7 +428,8 @@ def train_batched(envs: Sequence[Any], cfg: Optional[PPOConfig], total_steps: in
 
   state = _Envs(envs, keys, cfg, act_sig)
   gens = [torch.Generator().manual_seed(s) for s in seeds]
-  net = _Net(_Layout(state.obs_dim, int(np.prod(state.act_shape)), cfg.hidden_sizes), cfg, gens)
+  layout = networks.Layout(state.obs_dim, int(np.prod(state.act_shape)), cfg.hidden_sizes)
+  net = networks.Net(layout, cfg, gens)
   n_updates = -(-total_steps // t_len)
   steps, start = 0, time.perf_counter()
 
@@ -701,14 +465,14 @@ def train_batched(envs: Sequence[Any], cfg: Optional[PPOConfig], total_steps: in
                 gens[i].get_state(), steps_trained=steps) for i in range(n)]
 
 
-def _value_fn(net: _Net):
+def _value_fn(net: networks.Net):
   def value_fn(x):
     with torch.no_grad():
-      return _value(torch.as_tensor(np.asarray(x, np.float32)), net.vf).numpy()
+      return networks.value(torch.as_tensor(np.asarray(x, np.float32)), net.vf).numpy()
   return value_fn
 
 
-def _policy_fn(net: _Net):
+def _policy_fn(net: networks.Net):
   def policy_fn(x):
     with torch.no_grad():
       return net.policy_mean(torch.as_tensor(np.asarray(x, np.float32))).numpy()
@@ -771,15 +535,16 @@ class Agent:
     self.steps_trained = int(steps_trained)
     obs_dim = sum(int(np.prod(s)) for _, s in self.observation_signature)
     act_dim = int(np.prod(self.action_signature['shape']))
-    self._layout = _Layout(obs_dim, act_dim, cfg.hidden_sizes)
+    self._layout = networks.Layout(obs_dim, act_dim, cfg.hidden_sizes)
     if tuple(flat.shape) != (1, self._layout.size):
       raise ValueError(f'parameter row has shape {tuple(flat.shape)}, expected '
                        f'{(1, self._layout.size)} for this config and spec')
     if cfg.normalize_observations != (normalizer_state is not None):
       raise ValueError('normalizer state must be given exactly when the config normalises')
-    self._params = _Params(self._layout, flat, with_grad=False)
-    self._normalizer = (None if normalizer_state is None
-                        else ObsNormalizer.from_state(normalizer_state, cfg.obs_clip))
+    self._params = networks.Params(self._layout, flat, with_grad=False)
+    self._normalizer = (
+        None if normalizer_state is None
+        else networks.ObsNormalizer.from_state(normalizer_state, cfg.obs_clip))
     if self._normalizer is not None and self._normalizer.mean.shape != (1, obs_dim):
       raise ValueError(f'normalizer has {self._normalizer.mean.shape[1]} entries, expected '
                        f'{obs_dim}')
@@ -794,7 +559,7 @@ class Agent:
 
   def _observe(self, observation) -> torch.Tensor:
     """The network input for one observation as a (1, 1, D) tensor."""
-    flatten_observation(observation, self.observation_keys, out=self._buf[0])
+    envspec.flatten_observation(observation, self.observation_keys, out=self._buf[0])
     if not np.isfinite(self._buf).all():
       raise ValueError(_nonfinite_message(observation, self.observation_keys))
     x = self._buf if self._normalizer is None else self._normalizer.normalize(self._buf)
@@ -816,24 +581,26 @@ class Agent:
         message names the keys), as ``env.step`` refuses such actions.
     """
     with torch.inference_mode():
-      a = _policy_mean(self._observe(observation), self._pi_layers,
-                       self._layout.act_dim)[0, 0]
+      a = networks.policy_mean(self._observe(observation), self._pi_layers,
+                               self._layout.act_dim)[0, 0]
       if not deterministic:
         a = a + torch.exp(self._params.t['log_std'][0]) * torch.randn(
             a.shape, generator=self.generator)
       a = a.numpy().astype(np.float64)
-    return _to_env_action(a, self.config, self._low, self._high).reshape(self._act_shape)
+    return networks.to_env_action(a, self.config, self._low,
+                                  self._high).reshape(self._act_shape)
 
   def value(self, observation) -> float:
     """The value estimate V(observation)."""
     with torch.inference_mode():
-      return float(_value(self._observe(observation), self._vf_layers)[0, 0])
+      return float(networks.value(self._observe(observation), self._vf_layers)[0, 0])
 
   def check_env(self, env) -> None:
     """Raises ValueError naming what differs if ``env``'s specs differ from training."""
-    _, act_sig = _check_env(env)
-    diffs = spec_differences(self.observation_signature, self.action_signature,
-                              observation_signature(env.observation_spec()), act_sig)
+    _, act_sig = envspec.check_env(env)
+    diffs = envspec.spec_differences(self.observation_signature, self.action_signature,
+                                     envspec.observation_signature(env.observation_spec()),
+                                     act_sig)
     if diffs:
       raise ValueError('env spec differs from the one the agent was trained on: '
                        + '; '.join(diffs))
@@ -875,9 +642,9 @@ class BatchedPolicy:
   The agents' parameter rows are stacked into (N, in, out) layers and applied with
   the same ``torch.baddbmm`` kernels as training acts with, so member i's action
   is ``agents[i].act(observation, deterministic=True)`` up to the rounding of the
-  batched kernels (identical to N=1 on some CPUs, ~1e-7 apart on others; see the
-  module docstring). Observations are flattened and normalised per member exactly
-  as ``Agent.act`` does. The agents' current parameters are copied at
+  batched kernels (identical to N=1 on some CPUs, ~1e-7 apart on others; see
+  ``agents.ppo``'s module docstring). Observations are flattened and normalised per
+  member exactly as ``Agent.act`` does. The agents' current parameters are copied at
   construction: build a new one after changing them.
 
   Args:
@@ -896,8 +663,8 @@ class BatchedPolicy:
     for j, a in enumerate(agents[1:], 1):
       if a.config != first.config:
         raise ValueError(f'agents[{j}] has another config than agents[0]')
-      diffs = spec_differences(first.observation_signature, first.action_signature,
-                                a.observation_signature, a.action_signature)
+      diffs = envspec.spec_differences(first.observation_signature, first.action_signature,
+                                       a.observation_signature, a.action_signature)
       if a.observation_keys != first.observation_keys:
         diffs.append('observation keys differ')
       if diffs:
@@ -906,10 +673,11 @@ class BatchedPolicy:
     self._keys = first.observation_keys
     self._layout = first._layout  # pylint: disable=protected-access
     flat = torch.cat([a._params.flat.detach() for a in agents])  # pylint: disable=protected-access
-    self._pi_layers = _Params(self._layout, flat, with_grad=False).layers('pi')
+    self._pi_layers = networks.Params(self._layout, flat, with_grad=False).layers('pi')
     self._normalizer = None
     if first.config.normalize_observations:
-      self._normalizer = ObsNormalizer(self.n, self._layout.obs_dim, first.config.obs_clip)
+      self._normalizer = networks.ObsNormalizer(self.n, self._layout.obs_dim,
+                                                first.config.obs_clip)
       for i, a in enumerate(agents):
         norm = a._normalizer  # pylint: disable=protected-access
         self._normalizer.mean[i], self._normalizer.var[i] = norm.mean[0], norm.var[0]
@@ -941,21 +709,21 @@ class BatchedPolicy:
       if obs is None:
         buf[i] = 0.0  # computed and discarded: members do not mix in a batched forward
       else:
-        flatten_observation(obs, self._keys, out=buf[i])
+        envspec.flatten_observation(obs, self._keys, out=buf[i])
         if not np.isfinite(buf[i]).all():
           raise ValueError(f'member {i}: {_nonfinite_message(obs, self._keys)}')
     x = buf if self._normalizer is None else self._normalizer.normalize(buf)
     with torch.inference_mode():
-      mean = _policy_mean(torch.from_numpy(x.copy()).unsqueeze(1), self._pi_layers,
-                          self._layout.act_dim)[:, 0]
+      mean = networks.policy_mean(torch.from_numpy(x.copy()).unsqueeze(1), self._pi_layers,
+                                  self._layout.act_dim)[:, 0]
       u = mean.numpy().astype(np.float64)
-    env_a = _to_env_action(u, self.config, self._low, self._high)
+    env_a = networks.to_env_action(u, self.config, self._low, self._high)
     return [None if obs is None else env_a[i].reshape(self._act_shape)
             for i, obs in enumerate(observations)]
 
 
 def _nonfinite_message(observation, keys) -> str:
-  names = nonfinite_keys(observation, keys) or ['(an entry)']
+  names = envspec.nonfinite_keys(observation, keys) or ['(an entry)']
   return (f'observation is not finite in {", ".join(names)} (NaN, inf, or beyond '
           'float32, the precision the policy computes in)')
 

@@ -1,4 +1,7 @@
-"""Tests of agents/ppo.py on a tiny dm_env point mass (no simulator mocks)."""
+"""Tests of agents/ppo.py, agents/networks.py and agents/policy.py.
+
+On a tiny dm_env point mass (no simulator mocks).
+"""
 
 import collections
 import dataclasses
@@ -17,6 +20,8 @@ import pytest
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from agents import atomic  # noqa: E402
+from agents import networks  # noqa: E402
 from agents import ppo  # noqa: E402
 
 torch.set_num_threads(1)
@@ -223,9 +228,9 @@ def test_log_prob_and_entropy_match_torch_distributions():
   log_std = torch.randn(3, 1, 4, generator=g) * 0.5
   actions = mean + torch.randn(3, 7, 4, generator=g) * 2.0
   ref = torch.distributions.Normal(mean, log_std.exp())
-  torch.testing.assert_close(ppo._gaussian_log_prob(actions, mean, log_std),
+  torch.testing.assert_close(networks.gaussian_log_prob(actions, mean, log_std),
                              ref.log_prob(actions).sum(-1), rtol=1e-5, atol=1e-5)
-  torch.testing.assert_close(ppo._gaussian_entropy(log_std[:, 0]),
+  torch.testing.assert_close(networks.gaussian_entropy(log_std[:, 0]),
                              ref.entropy()[:, 0].sum(-1), rtol=1e-5, atol=1e-5)
 
 
@@ -247,7 +252,7 @@ def test_adam_is_mpi_adams_formula_and_differs_from_torch_adam_only_by_epsilon()
 
   def ours(eps):
     flat = start.clone()
-    adam = ppo._Adam(flat, eps)
+    adam = networks.Adam(flat, eps)
     return _run_adam(lambda: adam.step(lr), flat, grads)
 
   # MpiAdam (stable_baselines/common/mpi_adam.py) in float64 numpy.
@@ -281,7 +286,7 @@ def test_adam_is_mpi_adams_formula_and_differs_from_torch_adam_only_by_epsilon()
 def test_obs_normalizer_matches_numpy_mean_and_std_of_the_fed_data():
   rng = np.random.RandomState(0)
   data = rng.normal([3.0, -200.0, 0.0], [0.5, 40.0, 1e-3], size=(500, 2, 3))
-  norm = ppo.ObsNormalizer(2, 3, clip=10.0)
+  norm = networks.ObsNormalizer(2, 3, clip=10.0)
   for x in data:
     norm.update(x)
   np.testing.assert_allclose(norm.mean, data.mean(0), rtol=1e-6)
@@ -297,9 +302,9 @@ def test_obs_normalizer_matches_numpy_mean_and_std_of_the_fed_data():
 
 def test_orthogonal_init_gains_as_mlp_policy():
   """MlpPolicy (ortho_init): orthonormal columns x gain: sqrt 2 hidden, 0.01 pi, 1 vf."""
-  layout = ppo._Layout(5, 3, (64, 64))
+  layout = networks.Layout(5, 3, (64, 64))
   row = torch.zeros(1, layout.size)
-  ppo._init_member(layout, row, ppo.PPOConfig.paper(), torch.Generator().manual_seed(0))
+  networks.init_member(layout, row, ppo.PPOConfig.paper(), torch.Generator().manual_seed(0))
   v = layout.views(row)
   w = v['pi1w'][0]  # (64, 64)
   torch.testing.assert_close(w.T @ w, 2.0 * torch.eye(64), rtol=0, atol=1e-5)
@@ -318,15 +323,15 @@ def test_orthogonal_init_gains_as_mlp_policy():
 def _policy_grad(ratio, adv, clip=0.2):
   """Gradient of the clipped policy loss w.r.t. the policy parameters for one sample."""
   torch.manual_seed(0)
-  layout = ppo._Layout(2, 1, (8,))
-  params = ppo._Params(layout, torch.zeros(1, layout.size), with_grad=True)
-  ppo._init_member(layout, params.flat, ppo.PPOConfig(policy_init_gain=1.0),
-                   torch.Generator().manual_seed(0))
+  layout = networks.Layout(2, 1, (8,))
+  params = networks.Params(layout, torch.zeros(1, layout.size), with_grad=True)
+  networks.init_member(layout, params.flat, ppo.PPOConfig(policy_init_gain=1.0),
+                       torch.Generator().manual_seed(0))
   obs = torch.tensor([[[0.3, -0.2]]])
   act = torch.tensor([[[0.5]]])
   with torch.no_grad():
-    mean = ppo._policy_mean(obs, params.layers('pi'), 1)
-    logp = ppo._gaussian_log_prob(act, mean, params.t['log_std'].unsqueeze(1))
+    mean = networks.policy_mean(obs, params.layers('pi'), 1)
+    logp = networks.gaussian_log_prob(act, mean, params.t['log_std'].unsqueeze(1))
   old = logp - math.log(ratio)  # so that pi / pi_old == ratio
   loss, *_rest, r, _ = ppo.ppo_loss(params.layers('pi'), params.layers('vf'), params.t['log_std'],
                                     obs, act, torch.tensor([[adv]]), torch.zeros(1, 1), old,
@@ -580,8 +585,8 @@ def test_save_load_act_identical(tmp_path, monkeypatch, preset):
   agent = ppo.train(env, _small_cfg(preset), 256, 0)
   path = str(tmp_path / 'agent.pt')
   writes = []
-  real = ppo.atomic.atomic_write
-  monkeypatch.setattr(ppo.atomic, 'atomic_write',
+  real = atomic.atomic_write
+  monkeypatch.setattr(atomic, 'atomic_write',
                       lambda p, data: (writes.append(p), real(p, data)))
   agent.save(path)
   assert writes == [path]  # through the project's one atomic writer
@@ -732,14 +737,14 @@ def test_nan_reward_stops_training_naming_the_update():
 
 def test_nan_parameters_injected_from_callback_name_the_update(monkeypatch):
   captured = {}
-  real_params = ppo._Params
+  real_params = networks.Params
 
   class Spy(real_params):
     def __init__(self, *a, **k):
       super().__init__(*a, **k)
       captured.setdefault('flat', self.flat)
 
-  monkeypatch.setattr(ppo, '_Params', Spy)
+  monkeypatch.setattr(networks, 'Params', Spy)
 
   def on_update(i, d):
     if d['update'] == 3:
