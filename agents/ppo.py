@@ -3,8 +3,8 @@
 The file reads top to bottom like CleanRL's ``ppo_continuous_action.py``: GAE,
 then the training loop (rollout, advantages, loss, update) and ``train``. The
 batched networks, the hand-written Adam, the Gaussian and the observation
-normaliser are in ``agents/networks.py``; the trained ``Agent`` and save/load
-follow the loop here.
+normaliser are in ``agents/networks.py``; the trained ``Agent``,
+``BatchedPolicy``, save and ``load`` in ``agents/policy.py``, re-exported here.
 The config (``PPOConfig`` and its presets, ``agents/config.py``) and the dm_env
 boundary (observation keys, flattening, spec checks, ``agents/envspec.py``) are
 torch-free modules, re-exported here, so that the experiment driver checks a
@@ -47,10 +47,6 @@ in the caller for reproducible numbers.
 """
 
 import dataclasses
-import hashlib
-import io
-import json
-import pickle
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence
 import warnings
@@ -58,7 +54,6 @@ import warnings
 import numpy as np
 import torch
 
-from agents import atomic
 from agents import envspec
 from agents import networks
 # Re-exported (ppo.PPOConfig, ppo.flatten_observation, ...): torch-free modules.
@@ -68,6 +63,11 @@ from agents.envspec import KeyPath  # pylint: disable=unused-import
 from agents.envspec import flatten_observation
 from agents.envspec import nonfinite_keys  # pylint: disable=unused-import
 from agents.envspec import observation_keys  # pylint: disable=unused-import
+# Re-exported (ppo.Agent, ppo.load, ...): the trained agent.
+from agents.policy import Agent
+from agents.policy import BatchedPolicy  # pylint: disable=unused-import
+from agents.policy import act_batched  # pylint: disable=unused-import
+from agents.policy import load  # pylint: disable=unused-import
 
 # Leaves are strided views into the flat buffer, so autograd notes (once) that their
 # grads do not have "its" preferred layout; that is intended (grads accumulate in place
@@ -492,306 +492,3 @@ def _explained_variance(values: np.ndarray, returns: np.ndarray) -> np.ndarray:
   var_r = returns.var(0)
   with np.errstate(divide='ignore', invalid='ignore'):
     return np.where(var_r > 0, 1.0 - (returns - values).var(0) / var_r, np.nan)
-
-
-# --------------------------------------------------------------------------------------
-# The trained agent, save and load
-# --------------------------------------------------------------------------------------
-
-_FORMAT = 'agents.ppo/3'  # 3: with the SHA-256 of its contents, verified on load
-_UNVERIFIED_FORMAT = 'agents.ppo/2'  # before the checksum: loads, with a warning
-_DIGESTED = ('format', 'config', 'observation_keys', 'observation_signature',
-             'action_signature', 'steps_trained')
-
-
-def _digest(state: Dict[str, Any]) -> str:
-  """SHA-256 of an agent file's contents: weights, normaliser, generator, config, specs.
-
-  Computed from the values (tensor bytes, canonical JSON), so the file's zip
-  container may differ while the agent is the same.
-  """
-  h = hashlib.sha256()
-  h.update(json.dumps({k: state[k] for k in _DIGESTED}, sort_keys=True).encode())
-  h.update(state['params'].detach().contiguous().numpy().tobytes())
-  norm = state['normalizer']
-  if norm is not None:
-    h.update(norm['mean'].contiguous().numpy().tobytes())
-    h.update(norm['var'].contiguous().numpy().tobytes())
-    h.update(repr(float(norm['count'])).encode())
-  h.update(state['generator_state'].contiguous().numpy().tobytes())
-  return h.hexdigest()
-
-
-class Agent:
-  """A trained PPO policy: acts on dm_env observation dicts (no gradients)."""
-
-  def __init__(self, cfg: PPOConfig, keys, obs_signature, action_signature,
-               flat: torch.Tensor, normalizer_state: Optional[Dict[str, Any]],
-               generator_state: torch.Tensor, steps_trained: int = 0):
-    self.config = cfg
-    self.observation_keys = tuple(k if isinstance(k, str) else tuple(k) for k in keys)
-    self.observation_signature = [(str(a), [int(s) for s in b]) for a, b in obs_signature]
-    self.action_signature = dict(action_signature)
-    self.steps_trained = int(steps_trained)
-    obs_dim = sum(int(np.prod(s)) for _, s in self.observation_signature)
-    act_dim = int(np.prod(self.action_signature['shape']))
-    self._layout = networks.Layout(obs_dim, act_dim, cfg.hidden_sizes)
-    if tuple(flat.shape) != (1, self._layout.size):
-      raise ValueError(f'parameter row has shape {tuple(flat.shape)}, expected '
-                       f'{(1, self._layout.size)} for this config and spec')
-    if cfg.normalize_observations != (normalizer_state is not None):
-      raise ValueError('normalizer state must be given exactly when the config normalises')
-    self._params = networks.Params(self._layout, flat, with_grad=False)
-    self._normalizer = (
-        None if normalizer_state is None
-        else networks.ObsNormalizer.from_state(normalizer_state, cfg.obs_clip))
-    if self._normalizer is not None and self._normalizer.mean.shape != (1, obs_dim):
-      raise ValueError(f'normalizer has {self._normalizer.mean.shape[1]} entries, expected '
-                       f'{obs_dim}')
-    self.generator = torch.Generator()
-    self.generator.set_state(generator_state)
-    self._low = np.asarray(self.action_signature['minimum'], np.float64)
-    self._high = np.asarray(self.action_signature['maximum'], np.float64)
-    self._act_shape = tuple(self.action_signature['shape'])
-    self._buf = np.zeros((1, obs_dim), np.float32)
-    self._pi_layers = self._params.layers('pi')
-    self._vf_layers = self._params.layers('vf')
-
-  def _observe(self, observation) -> torch.Tensor:
-    """The network input for one observation as a (1, 1, D) tensor."""
-    envspec.flatten_observation(observation, self.observation_keys, out=self._buf[0])
-    if not np.isfinite(self._buf).all():
-      raise ValueError(_nonfinite_message(observation, self.observation_keys))
-    x = self._buf if self._normalizer is None else self._normalizer.normalize(self._buf)
-    return torch.from_numpy(x.copy())[None]
-
-  def act(self, observation, deterministic: bool = False) -> np.ndarray:
-    """Chooses an action for one observation.
-
-    Args:
-      observation: a TimeStep's observation (dict as in the training env's spec).
-      deterministic: use the mean action instead of sampling.
-
-    Returns:
-      A float64 array in the env's action space (spec shape, within its bounds).
-      Stochastic actions draw from ``agent.generator``.
-
-    Raises:
-      ValueError: the observation holds NaN, inf or a value beyond float32 (the
-        message names the keys), as ``env.step`` refuses such actions.
-    """
-    with torch.inference_mode():
-      a = networks.policy_mean(self._observe(observation), self._pi_layers,
-                               self._layout.act_dim)[0, 0]
-      if not deterministic:
-        a = a + torch.exp(self._params.t['log_std'][0]) * torch.randn(
-            a.shape, generator=self.generator)
-      a = a.numpy().astype(np.float64)
-    return networks.to_env_action(a, self.config, self._low,
-                                  self._high).reshape(self._act_shape)
-
-  def value(self, observation) -> float:
-    """The value estimate V(observation)."""
-    with torch.inference_mode():
-      return float(networks.value(self._observe(observation), self._vf_layers)[0, 0])
-
-  def check_env(self, env) -> None:
-    """Raises ValueError naming what differs if ``env``'s specs differ from training."""
-    _, act_sig = envspec.check_env(env)
-    diffs = envspec.spec_differences(self.observation_signature, self.action_signature,
-                                     envspec.observation_signature(env.observation_spec()),
-                                     act_sig)
-    if diffs:
-      raise ValueError('env spec differs from the one the agent was trained on: '
-                       + '; '.join(diffs))
-
-  def to_bytes(self) -> bytes:
-    """The contents of the file ``save`` writes."""
-    norm = None
-    if self._normalizer is not None:
-      s = self._normalizer.state(0)
-      norm = dict(mean=torch.from_numpy(s['mean']), var=torch.from_numpy(s['var']),
-                  count=s['count'])
-    state = dict(
-        format=_FORMAT, config=self.config.to_dict(),
-        observation_keys=[k if isinstance(k, str) else list(k) for k in self.observation_keys],
-        observation_signature=[[a, list(b)] for a, b in self.observation_signature],
-        action_signature=self.action_signature, steps_trained=self.steps_trained,
-        params=self._params.flat.detach().clone(), normalizer=norm,
-        generator_state=self.generator.get_state())
-    state['sha256'] = _digest(state)
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    return buf.getvalue()
-
-  def save(self, path: str) -> None:
-    """Saves everything needed to act exactly as now (``agents.atomic.atomic_write``).
-
-    The file stores the SHA-256 of its contents (weights, normaliser, generator,
-    config, specs), which ``load`` verifies.
-
-    Args:
-      path: destination file (conventionally ``*.pt``); its directory must exist.
-    """
-    atomic.atomic_write(path, self.to_bytes())
-
-
-class BatchedPolicy:
-  """Deterministic actions of N trained agents from one batched forward.
-
-  The agents' parameter rows are stacked into (N, in, out) layers and applied with
-  the same ``torch.baddbmm`` kernels as training acts with, so member i's action
-  is ``agents[i].act(observation, deterministic=True)`` up to the rounding of the
-  batched kernels (identical to N=1 on some CPUs, ~1e-7 apart on others; see
-  ``agents.ppo``'s module docstring). Observations are flattened and normalised per
-  member exactly as ``Agent.act`` does. The agents' current parameters are copied at
-  construction: build a new one after changing them.
-
-  Args:
-    agents: N ``Agent`` with the same config and the same observation and action
-      specs (e.g. the members of one ``train_batched`` group).
-
-  Raises:
-    ValueError: no agents, or their configs or specs differ.
-  """
-
-  def __init__(self, agents: Sequence['Agent']):
-    agents = list(agents)
-    if not agents:
-      raise ValueError('BatchedPolicy needs at least one agent')
-    first = agents[0]
-    for j, a in enumerate(agents[1:], 1):
-      if a.config != first.config:
-        raise ValueError(f'agents[{j}] has another config than agents[0]')
-      diffs = envspec.spec_differences(first.observation_signature, first.action_signature,
-                                       a.observation_signature, a.action_signature)
-      if a.observation_keys != first.observation_keys:
-        diffs.append('observation keys differ')
-      if diffs:
-        raise ValueError(f'agents[{j}] spec differs from agents[0]: ' + '; '.join(diffs))
-    self.config, self.n = first.config, len(agents)
-    self._keys = first.observation_keys
-    self._layout = first._layout  # pylint: disable=protected-access
-    flat = torch.cat([a._params.flat.detach() for a in agents])  # pylint: disable=protected-access
-    self._pi_layers = networks.Params(self._layout, flat, with_grad=False).layers('pi')
-    self._normalizer = None
-    if first.config.normalize_observations:
-      self._normalizer = networks.ObsNormalizer(self.n, self._layout.obs_dim,
-                                                first.config.obs_clip)
-      for i, a in enumerate(agents):
-        norm = a._normalizer  # pylint: disable=protected-access
-        self._normalizer.mean[i], self._normalizer.var[i] = norm.mean[0], norm.var[0]
-        self._normalizer.count[i] = norm.count[0]
-    self._low, self._high = first._low, first._high  # pylint: disable=protected-access
-    self._act_shape = first._act_shape  # pylint: disable=protected-access
-    self._buf = np.zeros((self.n, self._layout.obs_dim), np.float32)
-
-  def act(self, observations: Sequence[Any]) -> List[Optional[np.ndarray]]:
-    """Deterministic actions for one observation per member.
-
-    Args:
-      observations: N TimeStep observations, in member order; None for a member
-        that needs no action this call (e.g. its episodes are over).
-
-    Returns:
-      N float64 arrays in the env's action space (spec shape, within its bounds),
-      None where the observation was None.
-
-    Raises:
-      ValueError: an observation holds NaN, inf or a value beyond float32 (the
-        message names the member and the keys).
-    """
-    if len(observations) != self.n:
-      raise ValueError(f'need {self.n} observations (None for members without), got '
-                       f'{len(observations)}')
-    buf = self._buf
-    for i, obs in enumerate(observations):
-      if obs is None:
-        buf[i] = 0.0  # computed and discarded: members do not mix in a batched forward
-      else:
-        envspec.flatten_observation(obs, self._keys, out=buf[i])
-        if not np.isfinite(buf[i]).all():
-          raise ValueError(f'member {i}: {_nonfinite_message(obs, self._keys)}')
-    x = buf if self._normalizer is None else self._normalizer.normalize(buf)
-    with torch.inference_mode():
-      mean = networks.policy_mean(torch.from_numpy(x.copy()).unsqueeze(1), self._pi_layers,
-                                  self._layout.act_dim)[:, 0]
-      u = mean.numpy().astype(np.float64)
-    env_a = networks.to_env_action(u, self.config, self._low, self._high)
-    return [None if obs is None else env_a[i].reshape(self._act_shape)
-            for i, obs in enumerate(observations)]
-
-
-def _nonfinite_message(observation, keys) -> str:
-  names = envspec.nonfinite_keys(observation, keys) or ['(an entry)']
-  return (f'observation is not finite in {", ".join(names)} (NaN, inf, or beyond '
-          'float32, the precision the policy computes in)')
-
-
-def act_batched(agents: Sequence['Agent'], observations: Sequence[Any]
-                ) -> List[Optional[np.ndarray]]:
-  """``BatchedPolicy(agents).act(observations)``: deterministic actions of N agents.
-
-  For many steps build one ``BatchedPolicy`` and call its ``act`` (this re-stacks
-  the parameters on every call).
-  """
-  return BatchedPolicy(agents).act(observations)
-
-
-def load(path: str, env=None) -> Agent:
-  """Loads an Agent saved by ``Agent.save``.
-
-  Args:
-    path: the file.
-    env: optional dm_env environment to check the specs against.
-
-  Returns:
-    The Agent (same weights, normaliser, config, specs and generator state).
-
-  Raises:
-    FileNotFoundError: no such file.
-    ValueError: the file is empty, corrupt, not an agent file of this format, or
-      its contents do not match the SHA-256 stored in it (one line naming the
-      path), or ``env``'s spec differs (says what). A file of the format before the
-      checksum (agents.ppo/2) loads unverified, with a warning.
-  """
-  try:
-    state = torch.load(path, map_location='cpu', weights_only=True)
-  except FileNotFoundError:
-    raise
-  except Exception as e:  # torch raises many types for a damaged file  # pylint: disable=broad-except
-    # torch's unpickling message advises weights_only=False, which is wrong
-    # (and unsafe) here: name the kind of damage instead.
-    lines = str(e).strip().splitlines()
-    detail = ('not a torch file as Agent.save writes it'
-              if isinstance(e, pickle.UnpicklingError) or not lines else lines[0])
-    raise ValueError(f'{path} is not a readable agent file ({type(e).__name__}: {detail}); '
-                     'retrain or restore it') from None
-  if not isinstance(state, dict) or state.get('format') not in (_FORMAT, _UNVERIFIED_FORMAT):
-    found = state.get('format') if isinstance(state, dict) else type(state).__name__
-    raise ValueError(f'{path} is not an agents.ppo file of format {_FORMAT} (found {found!r})')
-  if state['format'] == _UNVERIFIED_FORMAT:
-    warnings.warn(f'{path} has no checksum (format {_UNVERIFIED_FORMAT}, saved before '
-                  'checksums): loaded unverified', stacklevel=2)
-  else:
-    try:
-      intact = state.get('sha256') == _digest(state)
-    except (KeyError, TypeError, AttributeError, RuntimeError, ValueError):
-      intact = False
-    if not intact:
-      raise ValueError(f'{path} is damaged: its contents do not match the SHA-256 stored '
-                       'in it (weights, normaliser, generator, config or specs changed '
-                       'since it was saved); retrain or restore it')
-  try:
-    keys = [k if isinstance(k, str) else tuple(k) for k in state['observation_keys']]
-    norm = state['normalizer']
-    if norm is not None:
-      norm = dict(mean=norm['mean'].numpy(), var=norm['var'].numpy(), count=norm['count'])
-    agent = Agent(PPOConfig.from_dict(state['config']), keys, state['observation_signature'],
-                  state['action_signature'], state['params'], norm,
-                  state['generator_state'], state.get('steps_trained', 0))
-  except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as e:
-    raise ValueError(f'{path} is a damaged agents.ppo file ({type(e).__name__}: {e})') from None
-  if env is not None:
-    agent.check_env(env)
-  return agent
