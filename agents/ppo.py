@@ -71,8 +71,8 @@ from agents.policy import load  # pylint: disable=unused-import
 
 # Leaves are strided views into the flat buffer, so autograd notes (once) that their
 # grads do not have "its" preferred layout; that is intended (grads accumulate in place
-# into the flat grad buffer), so silence that one message.
-warnings.filterwarnings('ignore', message='grad and param do not obey the gradient layout')
+# into the flat grad buffer), so ``_update`` silences that one message around backward.
+_LAYOUT_WARNING = 'grad and param do not obey the gradient layout'
 
 # --------------------------------------------------------------------------------------
 # GAE
@@ -319,7 +319,9 @@ def _update(net: networks.Net, gens, b: Batch, adv: np.ndarray, ret: np.ndarray,
         raise FloatingPointError(f'non-finite loss at update {update} (member(s) {bad}); '
                                  'check rewards and observations for NaN/inf')
       net.params.grad.zero_()
-      loss_i.sum().backward()
+      with warnings.catch_warnings():
+        warnings.filterwarnings('ignore', message=_LAYOUT_WARNING)
+        loss_i.sum().backward()
       if cfg.max_grad_norm is not None:
         norms = net.params.grad.norm(dim=1, keepdim=True)
         net.params.grad.mul_((cfg.max_grad_norm / (norms + 1e-6)).clamp_(max=1.0))
