@@ -7,8 +7,9 @@ trainings share one forward, one backward and one call of the hand-written Adam
 (elementwise, so per member). Also here: the diagonal Gaussian (log-density and
 entropy without ``torch.distributions``), the map from Gaussian samples to env
 actions, and SB3's observation filter. ``agents.ppo`` trains with these and
-``agents.policy`` acts with them; why the layout keeps batched and solo numbers
-as close as it can is in ``agents.ppo``'s module docstring and ``docs/ppo.md``.
+``agents.policy`` acts with them. What batched members guarantee is in
+``agents.ppo``'s module docstring; how this layout keeps batched and solo numbers
+close, in ``docs/ppo.md``.
 """
 
 import math
