@@ -424,8 +424,10 @@ def evaluate_group(runs, emit: Emit):
 
   Each run's eval env is its training env re-seeded with the eval seed
   (`HandEnvironment.reseed`: the episodes of a fresh build with that seed, tested
-  bit for bit, without the build's ~0.5 s), or a fresh env where that cannot be
-  done (suite domains, test faults). If the batched evaluation raises, each run is
+  bit for bit, without the build: about 0.06 s for a later build of the same hand
+  model in a process, the compile reused, 0.24 s for the first; see
+  `hand_suite.environment`), or a fresh env where that cannot be done (suite
+  domains, test faults). If the batched evaluation raises, each run is
   evaluated alone on a fresh env, so a failure fails only its own run.
 
   Args:

@@ -46,19 +46,22 @@ How each `composer.Environment` argument is honoured on the fast path:
   RK4 integrator with `legacy_step`: Composer's own loop.
 
 Composer compiles the model in `__init__` and again at the first `reset`. The
-second compile (about 0.25 s with the muscle length ranges) is skipped only when
-it cannot change the results: no `initialize_episode_mjcf` hooks, the MJCF is
-unchanged since `__init__`, and the first compile drew no random numbers. The
-one difference then: `env.physics` stays the same object, so handles taken
-before the first reset stay valid (and edits made through them before the
-first reset are kept, where Composer would compile them away).
+second compile is skipped only when it cannot change the results: no
+`initialize_episode_mjcf` hooks, the MJCF is unchanged since `__init__`, and
+the first compile drew no random numbers. The one difference then:
+`env.physics` stays the same object, so handles taken before the first reset
+stay valid (and edits made through them before the first reset are kept, where
+Composer would compile them away).
 
 Within a process, a model compiles once: every compile of the same MJCF (the
 same XML and assets) after the first gets a copy of the first one's compiled
 `MjModel` (MuJoCo's compile is a deterministic function of them; tested bit for
 bit against a fresh compile), so the N envs of a batched training pay for one
 compile. Not with `fast_step=False`, nor in pymjcf's debug or XML-logging modes
-(those need Composer's own compile).
+(those need Composer's own compile). Measured (wall time of
+`hand_suite.load('hand', 'roll')`, 2-core AMD EPYC): a process's first build of
+the hand model takes about 0.24 s, of which its compile about 0.17 s; a later
+build of the same model about 0.06 s, the compile reused.
 
 The fast path reads private state of `composer.Environment` and its hooks, so
 it is enabled only on the (dm-control, MuJoCo) pairs in `TESTED_PAIRS`; on
