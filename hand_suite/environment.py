@@ -88,11 +88,15 @@ import mujoco
 import numpy as np
 
 # (dm-control release, MuJoCo major.minor) pairs the whole test suite passes
-# on. dm-control 1.0.52 declares mujoco>=4.0.1 with no upper bound but fails
-# on MuJoCo 4.1 (its bindings lack MjModel.flex_solmix); 1.0.53 requires
-# mujoco>=4.1.0. Between 1.0.52 and 1.0.53 only dm_control's MuJoCo bindings
-# and MJCF schema changed: the Composer, observation and physics sources this
-# module reproduces are the same.
+# on: 1.0.52 with MuJoCo 4.0.x (the lock, 4.0.1) and 1.0.53 with 4.1.x (4.1.0).
+# setup.cfg's ranges (dm-control >=1.0.52,<1.0.54; mujoco >=4.0.1,<4.2) admit
+# these and one pair more, 1.0.52 with 4.1, which is refused here: dm-control
+# 1.0.52 declares mujoco>=4.0.1 with no upper bound but fails on MuJoCo 4.1 (its
+# bindings lack MjModel.flex_solmix); pip never picks it for a fresh install,
+# since 1.0.53 requires mujoco>=4.1.0 and pip takes the newest of both. Between
+# 1.0.52 and 1.0.53 only dm_control's MuJoCo bindings and MJCF schema changed:
+# the Composer, observation and physics sources this module reproduces are the
+# same.
 TESTED_PAIRS = (('1.0.52', '4.0'), ('1.0.53', '4.1'))
 # Installs the locked (tested) set; the README's set-up commands use it.
 INSTALL_TESTED = 'pip install -c requirements/lock.txt -e .'
