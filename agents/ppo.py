@@ -85,8 +85,11 @@ class _Layout:
     self.entries = []  # (name, offset, shape)
     offset = 0
     # Output heads are at least 2 wide: torch's bmm takes a different kernel for a
-    # width-1 output when the batch is 1, which would break batched == solo. The
-    # padding columns start at 0, get exactly zero gradient and so stay 0.
+    # width-1 output when the batch is 1, so a solo run (N = 1) would round its value
+    # head (and a 1-D action's head) otherwise than the members of a batch. Batched
+    # and solo agree only to float tolerance anyway (module docstring); this keeps
+    # one avoidable kernel difference out. The padding columns start at 0, get
+    # exactly zero gradient and so stay 0.
     self.head_width = {'pi': max(act_dim, 2), 'vf': 2}
     self.out_dim = {'pi': act_dim, 'vf': 1}
     for net in ('pi', 'vf'):
