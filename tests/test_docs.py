@@ -1,16 +1,21 @@
 """Every documented example runs as written, with tiny settings.
 
-The command examples are every `python run_experiment.py ...`, `python -m results.*` and
-`python -m hand_suite ...` line of the README's bash blocks and of run_experiment.py's
-help; they run in order in one scratch directory (so a later example finds what an
+The documents are README.md and docs/*.md. The command examples are every
+`python run_experiment.py ...`, `python -m results.*`, `python -m rendering.*` and
+`python -m hand_suite ...` line of their bash blocks (and of the README's inline code)
+and of run_experiment.py's help; a docs page's inline code names commands, it is not an
+example. They run in order in one scratch directory (so a later example finds what an
 earlier one wrote, as a reader's would), each sweep with `--num_runs=1
 --total_steps=2000 --eval_episodes=1 --group_size=1` appended (absl takes a flag's last
-value; examples that then coincide run once), `results.ablate` with `--episodes=1`. The README's Python blocks run with every `total_steps=<n>` cut to 2000. The
-set-up commands (venv, pip) are CI's to run; `--ray_address=auto` is dropped, so the Ray
-example starts a local Ray instead of joining a cluster.
+value; examples that then coincide run once), `results.ablate` with `--episodes=1`. The
+documents' Python blocks run with every `total_steps=<n>` cut to 2000 (a block that
+appears twice runs once). The set-up commands (venv, pip) are CI's to run; benchmarks
+are not run as tests; `--ray_address=auto` is dropped, so the Ray example starts a local
+Ray instead of joining a cluster.
 """
 
 import ast
+import glob
 import os
 import re
 import shlex
@@ -23,6 +28,8 @@ pytestmark = pytest.mark.slow  # about 3 minutes: some twenty real tiny sweeps
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = os.path.join(REPO, 'README.md')
+# The README first, then the docs pages in name order: the order examples run in.
+DOCS = [README, *sorted(glob.glob(os.path.join(REPO, 'docs', '*.md')))]
 # The flags' help is run_experiment.py's docstring; read, not imported (importing it
 # would define its absl flags in this process, beside hand_suite.__main__'s).
 with open(os.path.join(REPO, 'run_experiment.py'), encoding='utf-8') as _f:
@@ -30,17 +37,24 @@ with open(os.path.join(REPO, 'run_experiment.py'), encoding='utf-8') as _f:
 TINY = ('--num_runs=1', '--total_steps=2000', '--eval_episodes=1', '--group_size=1')
 _BLOCK = re.compile(r'```(\w+)\n(.*?)```', re.S)
 _CODE = re.compile(r'```(?P<lang>\w*)\n(?P<body>.*?)```|`(?P<inline>[^`\n]+)`', re.S)
-_RUNNABLE = ('python run_experiment.py', 'python -m results.', 'python -m hand_suite')
-_AFTER_SWEEPS = ('results.analyze', 'results.ablate', 'results.video', 'results.study')
+_RUNNABLE = ('python run_experiment.py', 'python -m results.', 'python -m rendering.',
+             'python -m hand_suite')
+_AFTER_SWEEPS = ('results.analyze', 'results.ablate', 'rendering.video', 'results.study')
 
 
-def _readme():
-  with open(README, encoding='utf-8') as f:
+def _read(path):
+  with open(path, encoding='utf-8') as f:
     return f.read()
 
 
-def _blocks(language):
-  return [body for lang, body in _BLOCK.findall(_readme()) if lang == language]
+def _blocks(language, paths=DOCS):
+  """The bodies of the documents' code blocks in `language`, in order, once each."""
+  out = []
+  for path in paths:
+    for lang, body in _BLOCK.findall(_read(path)):
+      if lang == language and body not in out:
+        out.append(body)
+  return out
 
 
 def _commands(text):
@@ -54,14 +68,15 @@ def _commands(text):
 
 
 def documented_commands():
-  """Every example command of the README (bash blocks and inline code, in order) and of
-  the flags' help, once each."""
+  """Every example command of the documents (bash blocks; the README's inline code too;
+  in order) and of the flags' help, once each."""
   texts = []
-  for match in _CODE.finditer(_readme()):
-    if match.group('lang') == 'bash':
-      texts.append(match.group('body'))
-    elif match.group('inline'):
-      texts.append(match.group('inline'))
+  for path in DOCS:
+    for match in _CODE.finditer(_read(path)):
+      if match.group('lang') == 'bash':
+        texts.append(match.group('body'))
+      elif match.group('inline') and path == README:
+        texts.append(match.group('inline'))
   seen, out = set(), []
   for text in [*texts, HELP]:
     for argv in _commands(text):
@@ -94,6 +109,7 @@ def test_there_are_examples_of_each_kind():
   commands = [' '.join(c[:3]) for c in documented_commands()]
   assert any(c.startswith('python run_experiment.py') for c in commands)
   assert any(c.startswith('python -m results.analyze') for c in commands)
+  assert _blocks('python', [README])
   assert len(_blocks('python')) >= 2
 
 
@@ -109,7 +125,7 @@ def test_every_documented_command_runs(tmp_path):
 
 
 @pytest.mark.parametrize('index', range(len(_blocks('python'))))
-def test_every_readme_python_block_runs(tmp_path, index):
+def test_every_documented_python_block_runs(tmp_path, index):
   code = re.sub(r'total_steps=[\d_.e]+', 'total_steps=2000', _blocks('python')[index])
   done = subprocess.run([sys.executable, '-c', code], cwd=tmp_path, env=_env(),
                         capture_output=True, text=True, timeout=300)
