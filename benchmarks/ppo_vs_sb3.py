@@ -297,7 +297,7 @@ def report(out_dir):
 def main():
   p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
   p.add_argument('--out_dir', default=DEFAULT_OUT_DIR,
-                 help='one JSON per finished run (committed: the README quotes them)')
+                 help='one JSON per finished run (committed: docs/ppo.md quotes them)')
   p.add_argument('--steps', type=int, default=200_000)
   p.add_argument('--seeds', type=int, default=10, help='seeds first_seed .. seeds-1')
   p.add_argument('--first_seed', type=int, default=0,
