@@ -43,7 +43,7 @@ from results import trimming
 NEAR = 0.10  # "close to significant": raw p below this
 
 
-# The study's design (README "Reference results"): sweeps 1-6, and the authors'
+# The study's design (docs/results.md): sweeps 1-6 and the authors'
 # configuration (its pilot).
 DESIGN = (
     Sweep('roll', '`roll`, Task 1 as the paper\'s text defines it (free hinge)',
@@ -579,7 +579,7 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
                  f'{machine} | {"; ".join(timings) or "not recorded"} |')
   return lines + ['', 'A sweep command\'s wall time and rate are recorded in its '
                   'manifest.json history when it ends; sweeps run before that was '
-                  'recorded say "not recorded" (the README gives their times).', '']
+                  'recorded say "not recorded" (docs/results.md gives their times).', '']
 
 
 def write_report(reference_dir: str, allow_extra: bool = False) -> str:
