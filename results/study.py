@@ -44,7 +44,7 @@ NEAR = 0.10  # "close to significant": raw p below this
 
 
 # The study's design (docs/results.md): sweeps 1-6 and the authors'
-# configuration (its pilot).
+# configuration; the second round's sweeps are `questions.SWEEPS`.
 DESIGN = (
     Sweep('roll', '`roll`, Task 1 as the paper\'s text defines it (free hinge)',
           ('none', 'touch', 'force', 'touch_null', 'force_null'), 50, 100_000),
