@@ -66,11 +66,9 @@ def _check_confidence(confidence: float) -> None:
     raise ValueError(f'confidence must be in (0, 1), got {confidence}')
 
 
-def _percentile_interval(boot: np.ndarray, confidence: float,
-                         axis: int = 0) -> Tuple[np.ndarray, np.ndarray]:
-  alpha = 1.0 - confidence
-  lo, hi = np.quantile(boot, [alpha / 2, 1.0 - alpha / 2], axis=axis)
-  return lo, hi
+# Rows x columns x resamples held at once by a batch of `bootstrap_ci_mean_columns`
+# (scipy materialises each resample; 2**23 float64 values = 64 MB).
+_BATCH_VALUES = 2 ** 23
 
 
 def bootstrap_ci_mean(x: Sequence[float],
@@ -81,7 +79,8 @@ def bootstrap_ci_mean(x: Sequence[float],
 
   Resamples the values with replacement ``n_resamples`` times and returns the
   (1 - confidence) / 2 and (1 + confidence) / 2 quantiles of the resampled
-  means (Efron & Tibshirani 1993, ch. 13).
+  means (Efron & Tibshirani 1993, ch. 13): ``scipy.stats.bootstrap(
+  method='percentile')``.
 
   Args:
     x: One-dimensional sample, finite values.
@@ -90,7 +89,7 @@ def bootstrap_ci_mean(x: Sequence[float],
     rng: A numpy Generator or an integer seed.
 
   Returns:
-    (low, high) bounds of the interval.
+    (low, high) bounds of the interval; (x, x) for a single value.
 
   Raises:
     ValueError: If ``x`` is empty, not 1-D or not finite, or the confidence
@@ -110,9 +109,9 @@ def bootstrap_ci_mean_columns(values: np.ndarray,
 
   Rows are the independent units (runs) and columns the repeated measures
   (episodes of a learning curve). One resample of the rows is shared by all
-  columns, so the band of a learning curve is the band of whole curves. The
-  resampled means are computed as multinomial weights times the matrix, so
-  memory is O(n_resamples x columns), not O(n_resamples x rows x columns).
+  columns, so the band of a learning curve is the band of whole curves:
+  ``scipy.stats.bootstrap(method='percentile', axis=0)``, in batches that hold
+  at most ``_BATCH_VALUES`` resampled values.
 
   Args:
     values: Array of shape (n_rows, n_columns), finite values.
@@ -121,7 +120,7 @@ def bootstrap_ci_mean_columns(values: np.ndarray,
     rng: A numpy Generator or an integer seed.
 
   Returns:
-    (low, high), two arrays of shape (n_columns,).
+    (low, high), two arrays of shape (n_columns,); with one row, that row.
 
   Raises:
     ValueError: If ``values`` is not a non-empty finite 2-D array, or the
@@ -136,20 +135,24 @@ def bootstrap_ci_mean_columns(values: np.ndarray,
   _check_confidence(confidence)
   if n_resamples < 1:
     raise ValueError(f'n_resamples must be >= 1, got {n_resamples}')
-  n = values.shape[0]
-  weights = _rng(rng).multinomial(n, np.full(n, 1.0 / n),
-                                  size=n_resamples) / n
-  boot = weights @ values  # (n_resamples, n_columns)
-  return _percentile_interval(boot, confidence)
+  if values.shape[0] == 1:  # scipy needs two rows; every resample is the one row
+    return values[0].copy(), values[0].copy()
+  batch = max(1, _BATCH_VALUES // values.size)
+  res = scipy_stats.bootstrap((values,), np.mean, n_resamples=n_resamples,
+                              batch=batch if batch < n_resamples else None,
+                              vectorized=True, axis=0, confidence_level=confidence,
+                              method='percentile', rng=_rng(rng))
+  ci = res.confidence_interval
+  return np.atleast_1d(ci.low), np.atleast_1d(ci.high)
 
 
 def iqm(x: np.ndarray, axis: int = -1) -> np.ndarray:
   """Interquartile mean: the mean of the middle 50% of the values.
 
-  Drops ``floor(0.25 n)`` values from each end of the sorted sample and
-  averages the rest, exactly as ``scipy.stats.trim_mean(x, 0.25)`` (and the
-  `rliable` library, Agarwal et al. 2021) do. Robust to the outlier runs that
-  the paper's authors removed by hand.
+  ``scipy.stats.trim_mean(x, 0.25)``: drops ``floor(0.25 n)`` values from each
+  end of the sorted sample and averages the rest, as the `rliable` library
+  (Agarwal et al. 2021) does. Robust to the outlier runs that the paper's
+  authors removed by hand.
 
   Args:
     x: Array of values; reduced along ``axis``.
@@ -162,13 +165,9 @@ def iqm(x: np.ndarray, axis: int = -1) -> np.ndarray:
     ValueError: If the reduced axis is empty.
   """
   x = np.asarray(x, dtype=np.float64)
-  n = x.shape[axis]
-  if n == 0:
+  if x.shape[axis] == 0:
     raise ValueError('iqm of an empty sample')
-  k = int(0.25 * n)
-  s = np.sort(x, axis=axis)
-  s = np.take(s, np.arange(k, n - k), axis=axis)
-  return s.mean(axis=axis)
+  return scipy_stats.trim_mean(x, 0.25, axis=axis)
 
 
 def stratified_bootstrap_ci(
@@ -181,8 +180,10 @@ def stratified_bootstrap_ci(
 
   Each stratum (in Agarwal et al. 2021: the runs of one task) is resampled
   with replacement independently, keeping its size; the resampled strata are
-  pooled and the statistic of the pool is recorded. With a single stratum
-  this is the ordinary percentile bootstrap.
+  pooled and the statistic of the pool is recorded: ``scipy.stats.bootstrap``
+  with one sample per stratum (``paired=False``, ``method='percentile'``). With
+  a single stratum this is the ordinary percentile bootstrap. A stratum of one
+  value enters every resample as itself.
 
   Args:
     strata: One or more one-dimensional samples.
@@ -204,13 +205,24 @@ def stratified_bootstrap_ci(
   _check_confidence(confidence)
   if n_resamples < 1:
     raise ValueError(f'n_resamples must be >= 1, got {n_resamples}')
-  gen = _rng(rng)
-  resampled = [s[gen.integers(0, s.size, size=(n_resamples, s.size))]
-               for s in arrays]
-  boot = statistic(np.concatenate(resampled, axis=1), axis=-1)
   point = float(statistic(np.concatenate(arrays), axis=-1))
-  lo, hi = _percentile_interval(boot, confidence)
-  return point, float(lo), float(hi)
+  varied = [s for s in arrays if s.size > 1]  # scipy resamples only these
+  if not varied:
+    return point, point, point
+
+  def pooled(*resampled, axis=-1):
+    parts, it = [], iter(resampled)
+    for s in arrays:
+      parts.append(next(it) if s.size > 1 else
+                   np.broadcast_to(s, resampled[0].shape[:-1] + (1,)))
+    return statistic(np.concatenate(parts, axis=axis), axis=axis)
+
+  res = scipy_stats.bootstrap(varied, pooled, n_resamples=n_resamples,
+                              vectorized=True, paired=False,
+                              confidence_level=confidence, method='percentile',
+                              rng=_rng(rng))
+  ci = res.confidence_interval
+  return point, float(ci.low), float(ci.high)
 
 
 def student_t(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:

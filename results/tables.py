@@ -282,9 +282,14 @@ def return_unit(timing: measures_lib.Timing) -> str:
 
 
 def _interval(lo, hi, values_range=None) -> str:
-  """'[lo, hi]', with † when a bootstrap interval is the sample's minimum and maximum."""
+  """'[lo, hi]', with † when a bootstrap interval is the sample's minimum and maximum.
+
+  Equal to rounding: the mean of n copies of a value, and scipy's interpolation
+  between two equal order statistics, can miss the value by an ulp.
+  """
   text = f'[{fmt(lo)}, {fmt(hi)}]'
-  if values_range is not None and (lo, hi) == values_range and lo != hi:
+  if (values_range is not None and lo != hi
+      and all(math.isclose(a, b, rel_tol=1e-12) for a, b in zip((lo, hi), values_range))):
     text += '†'
   return text
 

@@ -593,7 +593,9 @@ def test_two_run_study_says_it_is_too_small_and_gives_no_verdict(tmp_path):
   assert summary.count('too few runs for a verdict, no test is read') == 3
   # With 2 runs the percentile bootstrap's 2.5% and 97.5% quantiles are the two runs.
   rows = [r for r in _rows(os.path.join(root, 'roll_stats.csv')) if r['kind'] == 'level']
-  assert all((r['mean_ci_low'], r['mean_ci_high']) == (r['min'], r['max']) for r in rows)
+  for r in rows:
+    assert (float(r['mean_ci_low']), float(r['mean_ci_high'])) == pytest.approx(
+        (float(r['min']), float(r['max'])), rel=1e-12)
   stats_md = open(os.path.join(root, 'roll_stats.md'), encoding='utf-8').read()
   assert stats_md.count(']†') == 2 * len(rows)  # the mean's and the IQM's, every row
   assert '† The bootstrap interval equals the sample\'s minimum and maximum' in stats_md
@@ -602,6 +604,19 @@ def test_two_run_study_says_it_is_too_small_and_gives_no_verdict(tmp_path):
   assert 'N = 2 per level: too few runs for these to be findings' in report
   assert ('For none, touch, force (3 runs or fewer) the band is the range of the runs, '
           'not a 95% interval') in report
+
+
+def test_three_runs_keep_the_range_mark_through_rounding():
+  """With 3 runs the 2.5% quantile is the mean of three copies of the smallest run,
+  which (0.1 + 0.1 + 0.1) / 3 misses by an ulp: the mark is for equality to rounding."""
+  from results import stats  # pylint: disable=g-import-not-at-top
+  from results import tables  # pylint: disable=g-import-not-at-top
+  x = [0.1, 0.7, 1.3]
+  assert (0.1 + 0.1 + 0.1) / 3 != 0.1
+  d = stats.describe(x)
+  assert (d['mean_ci_low'], d['mean_ci_high']) == pytest.approx((0.1, 1.3), rel=1e-12)
+  assert tables._interval(d['mean_ci_low'], d['mean_ci_high'], (0.1, 1.3)).endswith('†')
+  assert tables._interval(0.1 * (1 + 1e-9), 1.3, (0.1, 1.3)).endswith(']')
 
 
 def test_a_level_of_enough_runs_has_no_range_mark(tmp_path):

@@ -29,6 +29,7 @@ import os
 
 import numpy as np
 import pytest
+from scipy import stats as scipy_stats
 
 from results import power
 from results import stats
@@ -176,6 +177,54 @@ def test_bootstrap_columns_share_resamples_and_match_scalar():
   assert lo[0] < x.mean() < hi[0]
 
 
+def _percentile_bootstrap_by_hand(strata, statistic, n_resamples, seed):
+  """Efron & Tibshirani's percentile interval, resampling each stratum as scipy does:
+  one rng.integers(0, n, (n_resamples, n)) draw per stratum, in order."""
+  gen = np.random.default_rng(seed)
+  resampled = [s[gen.integers(0, s.size, size=(n_resamples, s.size))] for s in strata]
+  boot = statistic(np.concatenate(resampled, axis=1), axis=-1)
+  return np.quantile(boot, [0.025, 0.975])
+
+
+def test_bootstrap_ci_is_the_percentile_interval_of_the_resampled_means():
+  """Percentile (not BCa or basic) intervals, drawn as scipy.stats.bootstrap draws."""
+  rng = np.random.default_rng(4)
+  for n in (2, 3, 7, 40):
+    x = rng.lognormal(2.0, 1.5, size=n)  # skewed: BCa and basic would move the bounds
+    by_hand = _percentile_bootstrap_by_hand([x], np.mean, 3000, 11)
+    assert stats.bootstrap_ci_mean(x, n_resamples=3000, rng=11) == pytest.approx(
+        tuple(by_hand), rel=1e-12)
+  x = rng.lognormal(2.0, 1.5, size=15)
+  lo, hi = stats.bootstrap_ci_mean(x, confidence=0.8, n_resamples=3000, rng=2)
+  gen = np.random.default_rng(2)
+  boot = x[gen.integers(0, x.size, size=(3000, x.size))].mean(axis=1)
+  assert (lo, hi) == pytest.approx(tuple(np.quantile(boot, [0.1, 0.9])), rel=1e-12)
+
+
+def test_bootstrap_of_two_runs_is_their_range_and_of_one_the_run():
+  # 2 runs: each extreme alone is 1/4 of the resamples, so the 2.5% and 97.5%
+  # quantiles are the two runs (to rounding).
+  assert stats.bootstrap_ci_mean([0.1, 0.7]) == pytest.approx((0.1, 0.7), rel=1e-12)
+  assert stats.bootstrap_ci_mean([3.5]) == (3.5, 3.5)
+  lo, hi = stats.bootstrap_ci_mean_columns(np.array([[1.0, -2.0]]))
+  np.testing.assert_array_equal(np.r_[lo, hi], [1.0, -2.0, 1.0, -2.0])
+  assert stats.stratified_bootstrap_ci([[3.5]]) == (3.5, 3.5, 3.5)
+
+
+def test_bootstrap_columns_in_batches_share_each_row_resample(monkeypatch):
+  """A band too large for one batch: each column's interval is its percentile
+  interval over the same row resamples, drawn batch after batch."""
+  rng = np.random.default_rng(8)
+  values = rng.normal(size=(6, 7))
+  monkeypatch.setattr(stats, '_BATCH_VALUES', 6 * 7 * 10)  # batches of 10 resamples
+  lo, hi = stats.bootstrap_ci_mean_columns(values, n_resamples=200, rng=3)
+  gen = np.random.default_rng(3)
+  idx = np.concatenate([gen.integers(0, 6, size=(10, 6)) for _ in range(20)])
+  boot = values[idx].mean(axis=1)  # (200, 7)
+  np.testing.assert_allclose(np.stack([lo, hi]), np.quantile(boot, [0.025, 0.975], axis=0),
+                             rtol=1e-12)
+
+
 def test_bootstrap_ci_rejects_bad_input():
   with pytest.raises(ValueError, match='empty'):
     stats.bootstrap_ci_mean([])
@@ -195,6 +244,31 @@ def test_iqm_known_values():
   np.testing.assert_allclose(stats.iqm(np.array([[100.0, 1, 2, 3, 4, 5, 6, -100],
                                                  [1.0, 1, 1, 1, 9, 9, 9, 9]])),
                              [3.5, 5.0])
+
+
+def test_iqm_is_scipys_trimmed_mean():
+  rng = np.random.default_rng(6)
+  for n in (1, 2, 3, 4, 5, 9, 50, 101):
+    x = rng.normal(size=(3, n))
+    np.testing.assert_allclose(stats.iqm(x), scipy_stats.trim_mean(x, 0.25, axis=-1),
+                               rtol=1e-15)
+  with pytest.raises(ValueError, match='empty'):
+    stats.iqm([])
+
+
+def test_stratified_bootstrap_resamples_each_stratum_by_itself():
+  rng = np.random.default_rng(9)
+  strata = [rng.normal(0, 1, 8), rng.normal(5, 3, 5)]
+  point, lo, hi = stats.stratified_bootstrap_ci(strata, stats.iqm, n_resamples=2000, rng=4)
+  assert point == pytest.approx(scipy_stats.trim_mean(np.concatenate(strata), 0.25))
+  assert (lo, hi) == pytest.approx(
+      tuple(_percentile_bootstrap_by_hand(strata, stats.iqm, 2000, 4)), rel=1e-12)
+  # A stratum of one value enters every resample as itself and draws nothing.
+  point, lo, hi = stats.stratified_bootstrap_ci([[100.0]] + strata, np.mean,
+                                                n_resamples=2000, rng=4)
+  by_hand = _percentile_bootstrap_by_hand(strata, lambda a, axis: (
+      a.sum(axis=axis) + 100.0) / 14, 2000, 4)
+  assert (lo, hi) == pytest.approx(tuple(by_hand), rel=1e-12)
 
 
 def test_stratified_bootstrap_keeps_strata_sizes():
