@@ -324,7 +324,9 @@ def welch_ci(x: Sequence[float], y: Sequence[float],
   """Welch confidence interval of mean(x) - mean(y) (unequal variances).
 
   mean(x) - mean(y) +- t_{(1+confidence)/2, df} sqrt(s_x^2/n_x + s_y^2/n_y),
-  with the Welch-Satterthwaite degrees of freedom df (Welch 1947).
+  with the Welch-Satterthwaite degrees of freedom df (Welch 1947):
+  ``scipy.stats.ttest_ind(equal_var=False).confidence_interval()``, the
+  interval that inverts `welch_t`.
 
   Args:
     x: First sample (at least 2 values).
@@ -341,12 +343,10 @@ def welch_ci(x: Sequence[float], y: Sequence[float],
   """
   x, y = _as_1d(x, 'x'), _as_1d(y, 'y')
   _check_confidence(confidence)
-  if x.size < 2 or y.size < 2:
+  if x.size < 2 or y.size < 2 or (np.ptp(x) == 0 and np.ptp(y) == 0):
     return float('nan'), float('nan')
-  c = welch_contrast([x, y], [1.0, -1.0], confidence)
-  if math.isnan(c['df']):  # both variances 0
-    return float('nan'), float('nan')
-  return c['lo'], c['hi']
+  ci = scipy_stats.ttest_ind(x, y, equal_var=False).confidence_interval(confidence)
+  return float(ci.low), float(ci.high)
 
 
 def welch_contrast(samples: Sequence[Sequence[float]], weights: Sequence[float],

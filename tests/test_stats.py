@@ -378,6 +378,18 @@ def test_student_ci_matches_r_on_sleep_data_and_inverts_the_test():
   assert all(math.isnan(v) for v in stats.student_ci([1.0], [2.0]))  # no df
 
 
+def test_welch_ci_inverts_welchs_test():
+  """Welch's interval excludes 0 iff Welch's p < 0.05; no interval without variance."""
+  rng = np.random.default_rng(7)
+  agree = 0
+  for _ in range(200):
+    a, b = rng.normal(0, 1, 12), rng.normal(0.8, 3, 6)
+    lo, hi = stats.welch_ci(a, b)
+    agree += (lo > 0 or hi < 0) == (stats.welch_t(a, b)[1] < 0.05)
+  assert agree == 200
+  assert all(math.isnan(v) for v in stats.welch_ci([1.0], [2.0, 3.0]))
+
+
 def test_wilson_ci_matches_newcombe_table_and_the_formula():
   """Newcombe (1998a) Table I, method 3, to the 4 decimals printed there."""
   published = {(81, 263): (0.2553, 0.3662), (15, 148): (0.0624, 0.1605),
