@@ -577,9 +577,8 @@ def probability_of_improvement(x: Sequence[float],
   Raises:
     ValueError: If a sample is empty, not 1-D or not finite.
   """
-  x, y = _as_1d(x, 'x'), _as_1d(y, 'y')
-  diff = x[:, None] - y[None, :]
-  return float(((diff > 0).sum() + 0.5 * (diff == 0).sum()) / diff.size)
+  u, _ = mann_whitney_u(x, y)
+  return u / (np.size(x) * np.size(y))
 
 
 def describe(x: Sequence[float],
