@@ -2,7 +2,9 @@
 
 Pure scipy, no I/O. Used by the report's power section: per pair of sensing levels,
 the power at the observed effect, the runs per level needed for 80% power, and the
-smallest difference detectable at the current number of runs.
+smallest difference detectable at the current number of runs. The power formula is
+written out over ``scipy.stats.nct`` because scipy has no closed-form t-test power
+(``scipy.stats.power`` estimates power by Monte Carlo simulation).
 
 Reference:
   Cohen, J. (1988). Statistical Power Analysis for the Behavioral Sciences, 2nd ed.

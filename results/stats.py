@@ -356,6 +356,7 @@ def welch_contrast(samples: Sequence[Sequence[float]], weights: Sequence[float],
   Standard error sqrt(sum_i w_i^2 s_i^2 / n_i) and Welch-Satterthwaite degrees
   of freedom; with weights (1, -1) this is Welch's interval and t-test of
   mean(x) - mean(y), and with (1, -1, -1, 1) a difference of two differences.
+  Written out because scipy's t-tests compare two means, not a contrast of k.
 
   Args:
     samples: Independent samples, each with at least 2 values.
@@ -499,7 +500,9 @@ def holm(pvalues: Sequence[float]) -> np.ndarray:
   value of the i-th is max over j <= i of min(1, (m - j + 1) p_(j)); a
   hypothesis is rejected at level alpha when its adjusted p-value is <= alpha.
   Controls the family-wise error rate under any dependence. NaN p-values are
-  left NaN and do not count towards m.
+  left NaN and do not count towards m. Written out because scipy has no Holm
+  (``scipy.stats.false_discovery_control`` offers Benjamini-Hochberg and
+  Benjamini-Yekutieli only, which control the false discovery rate instead).
 
   Args:
     pvalues: The raw p-values, each in [0, 1] or NaN.
@@ -534,6 +537,7 @@ def hedges_g(x: Sequence[float], y: Sequence[float]) -> float:
   s_pooled^2 = ((n_x - 1) s_x^2 + (n_y - 1) s_y^2) / df, and the exact
   small-sample correction J(df) = Gamma(df/2) / (sqrt(df/2) Gamma((df-1)/2))
   (Hedges 1981), which the familiar 1 - 3 / (4 df - 1) approximates.
+  Written out because scipy has no standardised mean difference.
 
   Args:
     x: First sample.
@@ -564,8 +568,9 @@ def probability_of_improvement(x: Sequence[float],
   """Probability of improvement P(X > Y) + 0.5 P(X = Y).
 
   The probability that a random run of X beats a random run of Y, ties
-  counting one half: the Mann-Whitney U statistic of x divided by
-  n_x n_y (Agarwal et al. 2021, who average it over tasks).
+  counting one half: the Mann-Whitney U statistic of x
+  (``scipy.stats.mannwhitneyu``) divided by n_x n_y (Agarwal et al. 2021, who
+  average it over tasks).
 
   Args:
     x: Sample of the candidate.
