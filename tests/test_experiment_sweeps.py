@@ -112,20 +112,27 @@ def no_staging_left(results_dir):
       assert not name.startswith('.tmp-'), name
 
 
+ROOT = os.geteuid() == 0
+NEEDS_NON_ROOT = 'root ignores permission bits: the no-permission case needs a non-root user'
+
+
 @contextlib.contextmanager
 def tmpfs(path, options):
-  """Mounts a tmpfs at path (needs root); yields False where mounting is not allowed."""
+  """Mounts a tmpfs at path; skips the test, saying why, where mounting is not allowed
+  (it needs root and a mount the container permits)."""
   os.makedirs(path, exist_ok=True)
   try:
-    mounted = subprocess.run(['mount', '-t', 'tmpfs', '-o', options, 'tmpfs', path],
-                             capture_output=True).returncode == 0
-  except OSError:  # no mount command
-    mounted = False
+    done = subprocess.run(['mount', '-t', 'tmpfs', '-o', options, 'tmpfs', path],
+                          capture_output=True, text=True)
+    refused = (done.stderr.strip() or f'exit {done.returncode}') if done.returncode else ''
+  except OSError as e:  # no mount command
+    refused = str(e)
+  if refused:
+    pytest.skip(f'cannot mount a tmpfs here ({refused})')
   try:
-    yield mounted
+    yield
   finally:
-    if mounted:
-      subprocess.run(['umount', '-l', path], capture_output=True)
+    subprocess.run(['umount', '-l', path], capture_output=True)
 
 
 def fill(directory):
@@ -428,16 +435,24 @@ def test_bad_input_is_one_line_before_any_work(tmp_path, args, words):
   assert {p: listing(p) for p in before} == before
 
 
-def test_unwritable_results_dir_is_one_line(tmp_path):
+@pytest.mark.parametrize('how', ['disk_full', 'no_write_permission', 'kernel_refuses'])
+def test_unwritable_results_dir_is_one_line(tmp_path, how):
   out = str(tmp_path / 'full')
-  with tmpfs(out, 'size=4k') as mounted:
-    if mounted:  # root: a full disk
+  os.makedirs(out)
+  with contextlib.ExitStack() as stack:
+    if how == 'disk_full':
+      stack.enter_context(tmpfs(out, 'size=4k'))
       fill(out)
       expected = 'No space left on device'
-    elif os.geteuid():  # not root: a directory without write permission
+    elif how == 'no_write_permission':
+      if ROOT:
+        pytest.skip(NEEDS_NON_ROOT)
       os.chmod(out, 0o500)
       expected = 'Permission denied'
-    else:  # root without mount: the kernel refuses directories in /sys
+    else:  # the kernel refuses directories in /sys, even to root
+      if not ROOT:
+        pytest.skip('needs root: /sys refuses a non-root user with Permission denied, '
+                    'the no_write_permission case')
       out = '/sys/hand_suite_test'
       expected = 'Operation not permitted'
     proc = run_cli(['--sensing=none', '--num_runs=1', f'--results_dir={out}/sweep'],
@@ -447,48 +462,52 @@ def test_unwritable_results_dir_is_one_line(tmp_path):
   assert len(lines) == 1 and expected in lines[0] and out in lines[0], proc.stderr
 
 
-@pytest.mark.parametrize('condition', ['disk_full', 'unwritable'])
-def test_write_errors_keep_written_runs_and_stop_new_work(tmp_path, condition):
+@pytest.mark.parametrize('how', ['disk_full', 'disk_full_injected', 'read_only',
+                                 'no_write_permission', 'file_in_the_way'])
+def test_write_errors_keep_written_runs_and_stop_new_work(tmp_path, how):
   out = str(tmp_path / 'out')
   cfg = config_lib.make_config(sensing='none,force,touch', num_runs=1, total_steps=1000,
                                eval_episodes=0, group_size=1, workers=1, results_dir=out)
   logs = []
-  injected = False
   with contextlib.ExitStack() as stack:
-    if condition == 'disk_full':
-      mounted = stack.enter_context(tmpfs(out, 'size=256k'))
+    log = logs.append
+    if how == 'disk_full':  # the disk fills up after the first run is written
+      stack.enter_context(tmpfs(out, 'size=256k'))
       expected = 'No space left on device'
 
       def log(line):
         logs.append(line)
-        if mounted and line.startswith('done roll/none/0'):
-          fill(out)  # the disk fills up after the first run is written
-      if not mounted:  # no tmpfs without root: inject ENOSPC at the writer boundary
-        injected = True
-        real = layout.atomic_write
+        if line.startswith('done roll/none/0'):
+          fill(out)
+    elif how == 'disk_full_injected':  # ENOSPC at the writer boundary, on any machine
+      expected = 'No space left on device'
+      real = layout.atomic_write
 
-        def atomic_write(path, data):
-          if os.sep + 'force' + os.sep in path:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
-          real(path, data)
-        stack.enter_context(pytest.MonkeyPatch.context()).setattr(
-            layout, 'atomic_write', atomic_write)
+      def atomic_write(path, data):
+        if os.sep + 'force' + os.sep in path:
+          raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), path)
+        real(path, data)
+      stack.enter_context(pytest.MonkeyPatch.context()).setattr(
+          layout, 'atomic_write', atomic_write)
     else:
-      log = logs.append
       manifest.write(cfg, None)
       level_dir = os.path.join(out, 'roll', 'force')
-      if stack.enter_context(tmpfs(level_dir, 'ro,size=16k')):
+      os.makedirs(level_dir)
+      if how == 'read_only':
+        stack.enter_context(tmpfs(level_dir, 'ro,size=16k'))
         expected = 'Read-only file system'
-      elif os.geteuid():  # not root: a directory without write permission
+      elif how == 'no_write_permission':
+        if ROOT:
+          pytest.skip(NEEDS_NON_ROOT)
         os.chmod(level_dir, 0o500)
         expected = 'Permission denied'
-      else:  # root without mount: a file where the level's directory belongs
+      else:  # a file where the level's directory belongs
         os.rmdir(level_dir)
         with open(level_dir, 'w') as f:
           f.write('in the way')
         expected = 'File exists'
     result = driver.run_sweep(cfg, faults={}, log=log)
-    assert result.finished == ['roll/none/0'], (injected, logs)
+    assert result.finished == ['roll/none/0'], logs
     assert finished(out, 'roll/none/0')
     layout.read_episodes(run_dir(out, 'roll/none/0'))
     assert expected in result.write_error and 'roll/force/run_0' in result.write_error
@@ -637,19 +656,25 @@ def test_copied_runs_are_refused_and_the_rest_analysed_only_when_asked(smoke, tm
   assert report.count('refused and left out (`--skip_refused`)') == 3
 
 
-def test_disk_full_during_the_analysis_is_one_line(smoke, tmp_path):
+@pytest.mark.parametrize('how', ['disk_full', 'no_write_permission', 'file_in_the_way'])
+def test_write_errors_during_the_analysis_are_one_line(smoke, tmp_path, how):
   smoke_out, _ = smoke
   out = str(tmp_path / 'full')
-  with tmpfs(out, 'size=2m') as mounted:
-    shutil.copytree(smoke_out, os.path.join(out, 'sweep'))
+  os.makedirs(out)
+  with contextlib.ExitStack() as stack:
+    if how == 'disk_full':
+      stack.enter_context(tmpfs(out, 'size=2m'))
     target = os.path.join(out, 'sweep')
-    if mounted:  # root: a full disk
+    shutil.copytree(smoke_out, target)
+    if how == 'disk_full':
       fill(out)
       expected = 'No space left on device'
-    elif os.geteuid():  # not root: a directory without write permission
+    elif how == 'no_write_permission':
+      if ROOT:
+        pytest.skip(NEEDS_NON_ROOT)
       os.chmod(target, 0o500)
       expected = 'Permission denied'
-    else:  # root without mount: a file where the figures directory belongs
+    else:  # a file where the figures directory belongs
       with open(os.path.join(target, layout.FIGURES), 'w') as f:
         f.write('in the way')
       expected = 'File exists'
