@@ -62,6 +62,7 @@ def sweep(tmp_path_factory):
   return root, out
 
 
+@pytest.mark.slow  # a real sweep and ablation (the module fixture)
 def test_ablation_files_hold_every_condition_and_real_is_the_sweeps_evaluation(sweep):
   _, out = sweep
   for level in ('force', 'touch_null'):
@@ -82,6 +83,7 @@ def test_ablation_files_hold_every_condition_and_real_is_the_sweeps_evaluation(s
         assert len(set(returns[c])) > 1, (run, c)   # episodes start apart
 
 
+@pytest.mark.slow  # the real sweep
 def test_ablation_table_is_the_paired_t_of_the_files(sweep):
   _, out = sweep
   table = _rows(os.path.join(out, f'{CONDITION}_ablation.csv'))
@@ -115,6 +117,7 @@ def test_ablation_table_is_the_paired_t_of_the_files(sweep):
   assert '| force | 2 | 4 |' in md
 
 
+@pytest.mark.slow  # the real sweep and analysis
 def test_the_sweeps_report_embeds_the_ablation_tables(sweep, tmp_path):
   _, out = sweep
   copy = tmp_path / 'copy'
@@ -135,6 +138,7 @@ def test_the_sweeps_report_embeds_the_ablation_tables(sweep, tmp_path):
   assert 'Test-time ablation' not in open(copy / 'REPORT.md', encoding='utf-8').read()
 
 
+@pytest.mark.slow  # the real sweep, a real process
 def test_ablation_rerun_keeps_complete_files(sweep):
   _, out = sweep
   path = os.path.join(layout.run_dir(str(out), CONDITION, 'force', 0), ablate.ABLATION)
@@ -145,6 +149,7 @@ def test_ablation_rerun_keeps_complete_files(sweep):
   assert (open(path, 'rb').read(), os.stat(path).st_mtime_ns) == before
 
 
+@pytest.mark.slow  # a real sweep
 def test_retraining_a_group_from_its_command_is_bit_for_bit(sweep):
   """What a committed reference sweep (no policies) relies on to be ablated."""
   root, out = sweep
@@ -168,6 +173,7 @@ def test_retraining_a_group_from_its_command_is_bit_for_bit(sweep):
     assert ca['ppo_config']['normalize_observations'] is True
 
 
+@pytest.mark.slow  # the real sweep
 def test_normalize_observations_is_part_of_the_experiment(sweep):
   root, out = sweep
   m = layout.read_manifest(str(out))
@@ -184,6 +190,7 @@ def test_normalize_observations_is_part_of_the_experiment(sweep):
   assert len(proc.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # the real sweep, a real process
 def test_ablate_without_policies_says_how_to_retrain(sweep, tmp_path):
   _, out = sweep
   committed = tmp_path / 'committed'
@@ -196,6 +203,7 @@ def test_ablate_without_policies_says_how_to_retrain(sweep, tmp_path):
   assert 'another --results_dir' in message
 
 
+@pytest.mark.slow  # a real process
 @pytest.mark.parametrize('args,words', [
     (['--episodes=0'], ['--episodes', '>= 1']),
     (['--results_dir=/nonexistent/sweep'], ['/nonexistent/sweep']),

@@ -317,6 +317,7 @@ def test_timing_comes_from_task_kwargs(tmp_path):
   assert any('episodes of [1000] steps' in w for w in cond.warnings)
 
 
+@pytest.mark.slow  # real processes
 def test_tables_are_byte_identical_across_runs_and_the_cli(tmp_path):
   root = write_condition(str(tmp_path / 'a'), 'roll', 'roll', n_runs=4)
   result = _run_cli(f'--results_dir={root}', '--allow_extra',
@@ -377,6 +378,7 @@ def test_moving_average_and_samples():
                                 [1000, 2000])
 
 
+@pytest.mark.slow  # real processes
 def test_bad_input_is_one_clear_line(tmp_path):
   empty = tmp_path / 'empty'
   empty.mkdir()
@@ -412,6 +414,7 @@ def test_corrupt_manifest_is_named_and_the_analysis_goes_on(tmp_path):
   assert open(manifest).read() == '{"truncated": '  # left as it was
 
 
+@pytest.mark.slow  # a real process
 def test_bad_flag_is_one_line():
   result = _run_cli('--results_dir=x', '--trim=paper')
   assert result.returncode == 2
@@ -488,6 +491,7 @@ def test_a_sweep_of_controls_alone_is_analysed_with_the_authors_trimming(tmp_pat
   assert shown == ['touch_shift', 'force_shift', 'touch_zeros', 'force_zeros']
 
 
+@pytest.mark.slow  # a real process over the reference
 def test_study_report_states_each_claim_from_the_runs(tmp_path):
   """results.study on a synthetic reference: verdicts by its rules, numbers as analyze's."""
   from results import study  # pylint: disable=g-import-not-at-top

@@ -405,6 +405,7 @@ runpy.run_path(sys.argv[0], run_name='__main__')
 """
 
 
+@pytest.mark.slow  # real processes
 def test_untested_pair_refused_by_import_and_cli(tmp_path):
   """Faking the installed versions: the import says so in one line, the CLI refuses in one."""
   script = tmp_path / 'probe.py'

@@ -35,6 +35,8 @@ from experiment import manifest
 from experiment import provenance
 from experiment import reaper
 
+pytestmark = pytest.mark.slow  # every test runs real sweeps, real processes or Ray
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(REPO, 'run_experiment.py')
 STEPS = 2000

@@ -61,6 +61,7 @@ def test_ppo_train_2e3_samples():
   assert action.shape == (9,)
 
 
+@pytest.mark.slow  # a real sweep
 def test_two_run_sweep_with_analysis(tmp_path):
   results_dir = tmp_path / 'sweep'
   done = subprocess.run(

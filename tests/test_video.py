@@ -46,6 +46,7 @@ def run_dir(tmp_path_factory):
   return str(run)
 
 
+@pytest.mark.slow  # a real process renders
 def test_mp4_has_expected_frames_and_traces(run_dir, tmp_path):
   import imageio.v3 as iio  # pylint: disable=g-import-not-at-top
   out = str(tmp_path / 'clip.mp4')
@@ -83,6 +84,7 @@ def test_gif_writer_frame_count(tmp_path):
   assert iio.imread(path, index=None).shape[:3] == (5, 32, 48)
 
 
+@pytest.mark.slow  # a real process
 def test_bad_run_dir_clear_message(tmp_path):
   result = _run_video(f'--run_dir={tmp_path}')
   assert result.returncode != 0
@@ -90,6 +92,7 @@ def test_bad_run_dir_clear_message(tmp_path):
   assert 'Traceback' not in result.stderr
 
 
+@pytest.mark.slow  # a real process
 def test_corrupt_policy_is_one_clear_line(tmp_path):
   for i, content in enumerate([b'', b'not a torch file at all',
                                b'PK\x03\x04' + b'\x00' * 64]):
@@ -106,6 +109,7 @@ def test_corrupt_policy_is_one_clear_line(tmp_path):
   assert not list(tmp_path.glob('*.mp4')) and not list(tmp_path.glob('*.gif'))
 
 
+@pytest.mark.slow  # a real process
 def test_bad_flags_are_one_line_before_rendering(run_dir, tmp_path):
   result = _run_video(f'--run_dir={run_dir}', '--fps=nan', '--steps=2',
                       f'--out={tmp_path / "x.mp4"}')
