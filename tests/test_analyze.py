@@ -317,6 +317,7 @@ def test_timing_comes_from_task_kwargs(tmp_path):
   assert any('episodes of [1000] steps' in w for w in cond.warnings)
 
 
+@pytest.mark.slow  # real processes
 def test_tables_are_byte_identical_across_runs_and_the_cli(tmp_path):
   root = write_condition(str(tmp_path / 'a'), 'roll', 'roll', n_runs=4)
   result = _run_cli(f'--results_dir={root}', '--allow_extra',
@@ -377,6 +378,7 @@ def test_moving_average_and_samples():
                                 [1000, 2000])
 
 
+@pytest.mark.slow  # real processes
 def test_bad_input_is_one_clear_line(tmp_path):
   empty = tmp_path / 'empty'
   empty.mkdir()
@@ -412,6 +414,7 @@ def test_corrupt_manifest_is_named_and_the_analysis_goes_on(tmp_path):
   assert open(manifest).read() == '{"truncated": '  # left as it was
 
 
+@pytest.mark.slow  # a real process
 def test_bad_flag_is_one_line():
   result = _run_cli('--results_dir=x', '--trim=paper')
   assert result.returncode == 2
@@ -488,6 +491,7 @@ def test_a_sweep_of_controls_alone_is_analysed_with_the_authors_trimming(tmp_pat
   assert shown == ['touch_shift', 'force_shift', 'touch_zeros', 'force_zeros']
 
 
+@pytest.mark.slow  # a real process over the reference
 def test_study_report_states_each_claim_from_the_runs(tmp_path):
   """results.study on a synthetic reference: verdicts by its rules, numbers as analyze's."""
   from results import study  # pylint: disable=g-import-not-at-top
@@ -593,7 +597,9 @@ def test_two_run_study_says_it_is_too_small_and_gives_no_verdict(tmp_path):
   assert summary.count('too few runs for a verdict, no test is read') == 3
   # With 2 runs the percentile bootstrap's 2.5% and 97.5% quantiles are the two runs.
   rows = [r for r in _rows(os.path.join(root, 'roll_stats.csv')) if r['kind'] == 'level']
-  assert all((r['mean_ci_low'], r['mean_ci_high']) == (r['min'], r['max']) for r in rows)
+  for r in rows:
+    assert (float(r['mean_ci_low']), float(r['mean_ci_high'])) == pytest.approx(
+        (float(r['min']), float(r['max'])), rel=1e-12)
   stats_md = open(os.path.join(root, 'roll_stats.md'), encoding='utf-8').read()
   assert stats_md.count(']†') == 2 * len(rows)  # the mean's and the IQM's, every row
   assert '† The bootstrap interval equals the sample\'s minimum and maximum' in stats_md
@@ -602,6 +608,19 @@ def test_two_run_study_says_it_is_too_small_and_gives_no_verdict(tmp_path):
   assert 'N = 2 per level: too few runs for these to be findings' in report
   assert ('For none, touch, force (3 runs or fewer) the band is the range of the runs, '
           'not a 95% interval') in report
+
+
+def test_three_runs_keep_the_range_mark_through_rounding():
+  """With 3 runs the 2.5% quantile is the mean of three copies of the smallest run,
+  which (0.1 + 0.1 + 0.1) / 3 misses by an ulp: the mark is for equality to rounding."""
+  from results import stats  # pylint: disable=g-import-not-at-top
+  from results import tables  # pylint: disable=g-import-not-at-top
+  x = [0.1, 0.7, 1.3]
+  assert (0.1 + 0.1 + 0.1) / 3 != 0.1
+  d = stats.describe(x)
+  assert (d['mean_ci_low'], d['mean_ci_high']) == pytest.approx((0.1, 1.3), rel=1e-12)
+  assert tables._interval(d['mean_ci_low'], d['mean_ci_high'], (0.1, 1.3)).endswith('†')
+  assert tables._interval(0.1 * (1 + 1e-9), 1.3, (0.1, 1.3)).endswith(']')
 
 
 def test_a_level_of_enough_runs_has_no_range_mark(tmp_path):
