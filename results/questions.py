@@ -194,7 +194,7 @@ def _call_text(c: Comparison) -> str:
   if c.too_small:
     return f'too few runs for a call, below {tables.MIN_RUNS} per level'
   return {'+': f'{c.a} beats {c.b} (both tests)', '−': f'{c.b} beats {c.a} (both tests)',
-          '0': 'no difference called (neither test at Holm p < 0.05)',
+          '0': 'no difference called: neither test at Holm p < 0.05',
           '?': 'the mean and rank tests disagree'}[c.call()]
 
 
