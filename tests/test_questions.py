@@ -127,4 +127,4 @@ def test_the_factorial_has_its_six_contrasts(loaded):
       (m, z) for m in ('live', 'none', 'dead') for z in ('1', '2.5'))
   got = questions.factorial(l)
   assert [what for _, what in got] == [w for _, _, w in questions.FACTORIAL_CONTRASTS]
-  assert all(c.n_a == c.n_b == 20 for c, _ in got)
+  assert all(c.n_a == c.n_b == l.sweep.n_planned for c, _ in got)
