@@ -360,6 +360,17 @@ def test_welch_contrast_of_two_is_welchs_interval_and_test():
   assert all(math.isnan(single[k]) for k in ('lo', 'hi', 'p', 'df'))
 
 
+def _inverts(ci, test, seed, sd_b, n_b):
+  """Whether `ci` excludes 0 exactly when `test`'s p < 0.05, on 200 random pairs."""
+  rng = np.random.default_rng(seed)
+  for _ in range(200):
+    a, b = rng.normal(0, 1, 12), rng.normal(0.8, sd_b, n_b)
+    lo, hi = ci(a, b)
+    if (lo > 0 or hi < 0) != (test(a, b)[1] < 0.05):
+      return False
+  return True
+
+
 def test_student_ci_matches_r_on_sleep_data_and_inverts_the_test():
   """Student's interval is R's t.test(var.equal = TRUE) and excludes 0 iff p < 0.05."""
   assert stats.student_ci(SLEEP_1, SLEEP_2) == pytest.approx((-3.363874, 0.203874),
@@ -368,25 +379,13 @@ def test_student_ci_matches_r_on_sleep_data_and_inverts_the_test():
   x, y = [1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 8.0, 10.0]
   half = 2.364624251592785 * math.sqrt(45 / 7 * (1 / 4 + 1 / 5))
   assert stats.student_ci(x, y) == pytest.approx((-3.5 - half, -3.5 + half), rel=1e-12)
-  rng = np.random.default_rng(5)
-  agree = 0
-  for _ in range(200):
-    a, b = rng.normal(0, 1, 12), rng.normal(0.8, 1, 9)
-    lo, hi = stats.student_ci(a, b)
-    agree += (lo > 0 or hi < 0) == (stats.student_t(a, b)[1] < 0.05)
-  assert agree == 200
+  assert _inverts(stats.student_ci, stats.student_t, seed=5, sd_b=1, n_b=9)
   assert all(math.isnan(v) for v in stats.student_ci([1.0], [2.0]))  # no df
 
 
 def test_welch_ci_inverts_welchs_test():
   """Welch's interval excludes 0 iff Welch's p < 0.05; no interval without variance."""
-  rng = np.random.default_rng(7)
-  agree = 0
-  for _ in range(200):
-    a, b = rng.normal(0, 1, 12), rng.normal(0.8, 3, 6)
-    lo, hi = stats.welch_ci(a, b)
-    agree += (lo > 0 or hi < 0) == (stats.welch_t(a, b)[1] < 0.05)
-  assert agree == 200
+  assert _inverts(stats.welch_ci, stats.welch_t, seed=7, sd_b=3, n_b=6)
   assert all(math.isnan(v) for v in stats.welch_ci([1.0], [2.0, 3.0]))
 
 
