@@ -33,7 +33,7 @@ def atomic_write(path: str, data: Union[bytes, str]) -> None:
       f.write(data)
       f.flush()
       os.fsync(f.fileno())
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
+    os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600; give the usual permissions
     os.replace(tmp, path)
   except BaseException:
     if os.path.exists(tmp):
@@ -41,7 +41,8 @@ def atomic_write(path: str, data: Union[bytes, str]) -> None:
     raise
 
 
-def _umask() -> int:
+def current_umask() -> int:
+  """The process's file mode creation mask (os.umask can only read it by setting it)."""
   mask = os.umask(0)
   os.umask(mask)
   return mask

@@ -38,6 +38,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from experiment import layout
+from experiment.config import SEED_RULE
 from experiment.config import RunSpec
 
 _RUN_NAME = re.compile(r'^run_(0|[1-9][0-9]*)$')
@@ -136,14 +137,12 @@ def _steps_per_batch(spec: RunSpec) -> int:
 
 
 def _recorded(cfg: Mapping[str, Any]) -> Tuple[Dict[str, Any], bool]:
-  """A run config's identity fields under today's names, and whether it is of the
-  first format (seed, env_seed, eval_env_seed, run_index; no task_kwargs,
-  ppo_config, planned_group)."""
+  """A run config's identity fields under today's names (its seeds:
+  `layout.recorded_seeds`), and whether it is of the first format (seed, env_seed,
+  eval_env_seed, run_index; no task_kwargs, ppo_config, planned_group)."""
   out = dict(cfg)
   first = 'seeds' not in cfg and 'seed' in cfg
   if first:
-    out['seeds'] = dict(agent=cfg.get('seed'), env=cfg.get('env_seed'),
-                        eval=cfg.get('eval_env_seed'))
     out['index'] = cfg.get('run_index', _MISSING)
     out.setdefault('condition', str(cfg.get('run_id', '')).split('/')[0])
   return out, first
@@ -161,7 +160,7 @@ def config_differences(cfg: Mapping[str, Any], spec: RunSpec) -> List[str]:
     'ppo_config.learning_rate', 'seeds.agent'); empty if it is the planned run.
   """
   rec, first = _recorded(cfg)
-  seeds = rec.get('seeds') if isinstance(rec.get('seeds'), dict) else {}
+  seeds = layout.recorded_seeds(cfg)
   planned = [
       ('domain', rec.get('domain', _MISSING), spec.domain),
       ('task', rec.get('task', _MISSING), spec.task),
@@ -175,7 +174,7 @@ def config_differences(cfg: Mapping[str, Any], spec: RunSpec) -> List[str]:
       ('seeds.agent', seeds.get('agent', _MISSING), spec.seed),
       ('seeds.env', seeds.get('env', _MISSING), spec.env_seed),
       ('seeds.eval', seeds.get('eval', _MISSING), spec.eval_seed),
-      ('seed_rule', rec.get('seed_rule', _MISSING), _seed_rule()),
+      ('seed_rule', rec.get('seed_rule', _MISSING), SEED_RULE),
   ]
   if spec.group:
     planned.append(('planned_group', rec.get('planned_group', _MISSING), list(spec.group)))
@@ -214,11 +213,6 @@ def _same(a, b) -> bool:
   if isinstance(a, dict) and isinstance(b, dict):
     return set(a) == set(b) and all(_same(a[k], b[k]) for k in a)
   return a == b
-
-
-def _seed_rule() -> str:
-  from experiment.config import SEED_RULE  # pylint: disable=g-import-not-at-top
-  return SEED_RULE
 
 
 def _numbering(table: Dict[str, np.ndarray], name: str) -> Optional[str]:
@@ -281,9 +275,8 @@ def _digest(path: str) -> str:
 
 
 def _seeds(path: str):
-  rec, _ = _recorded(layout.read_config(path))
-  seeds = rec.get('seeds')
-  if not isinstance(seeds, dict) or None in (seeds.get('agent'), seeds.get('env')):
+  seeds = layout.recorded_seeds(layout.read_config(path))
+  if None in (seeds.get('agent'), seeds.get('env')):
     return None
   return json.dumps([seeds.get('agent'), seeds.get('env'), seeds.get('eval')])
 

@@ -44,11 +44,12 @@ import numpy as np
 
 from agents.atomic import TMP_PREFIX
 from agents.atomic import atomic_write  # the one atomic writer, re-exported
+from agents.atomic import current_umask
 
 __all__ = ('MANIFEST', 'EPISODES', 'EVAL', 'POLICY', 'CONFIG', 'EPISODE_COLUMNS',
            'EVAL_COLUMNS', 'LayoutError', 'atomic_write', 'condition_dir', 'run_dir',
            'run_status', 'write_run', 'read_episodes', 'read_eval', 'read_config',
-           'read_manifest', 'discover', 'csv_text', 'json_text')
+           'recorded_seeds', 'read_manifest', 'discover', 'csv_text', 'json_text')
 
 MANIFEST = 'manifest.json'
 EPISODES = 'episodes.csv'
@@ -64,6 +65,7 @@ FAILURES = 'failures.log'  # the full error text of the last sweep's failed runs
 _RUN_NAME = re.compile(r'^run_(0|[1-9][0-9]*)$')
 _INT_COLUMNS = ('episode', 'steps')
 KWARG_SEP = '__'
+_FIRST_FORMAT_SEEDS = (('agent', 'seed'), ('env', 'env_seed'), ('eval', 'eval_env_seed'))
 
 
 class LayoutError(ValueError):
@@ -235,10 +237,9 @@ def write_run(path: str, files: Mapping[str, Union[bytes, str]]) -> str:
   os.makedirs(parent, exist_ok=True)
   staging = tempfile.mkdtemp(prefix=f'{TMP_PREFIX}{os.path.basename(path)}-', dir=parent)
   try:
-    os.chmod(staging, 0o777 & ~_umask())  # mkdtemp makes 0700; honour the umask
+    os.chmod(staging, 0o777 & ~current_umask())  # mkdtemp makes 0700; honour the umask
     for name, data in files.items():
       atomic_write(os.path.join(staging, name), data)
-      os.chmod(os.path.join(staging, name), 0o666 & ~_umask())
     try:
       os.rename(staging, path)  # fails if a non-empty directory appeared meanwhile
     except OSError as e:
@@ -251,12 +252,6 @@ def write_run(path: str, files: Mapping[str, Union[bytes, str]]) -> str:
     raise
   _fsync_dir(parent)
   return path
-
-
-def _umask() -> int:
-  mask = os.umask(0)
-  os.umask(mask)
-  return mask
 
 
 def _fsync_dir(path: str) -> None:
@@ -372,6 +367,25 @@ def read_config(path: str) -> Dict[str, Any]:
     LayoutError: missing or corrupt file (the message names it).
   """
   return _read_json(os.path.join(path, CONFIG), 'run file')
+
+
+def recorded_seeds(config: Mapping[str, Any]) -> Dict[str, Any]:
+  """The seeds a run's config.json records, under today's names.
+
+  Args:
+    config: a run's config (`read_config`).
+
+  Returns:
+    {'agent': ..., 'env': ..., 'eval': ...} from its `seeds` object, or, in the first
+    format (the committed reference runs), from `seed`, `env_seed` and `eval_env_seed`;
+    a seed it does not record is left out.
+  """
+  seeds = config.get('seeds')
+  if isinstance(seeds, dict):
+    return {k: seeds[k] for k in ('agent', 'env', 'eval') if k in seeds}
+  if 'seeds' in config:
+    return {}
+  return {new: config[old] for new, old in _FIRST_FORMAT_SEEDS if old in config}
 
 
 def read_manifest(results_dir: str) -> Dict[str, Any]:

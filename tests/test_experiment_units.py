@@ -72,6 +72,17 @@ def test_plan_reproduces_the_reference_seeds():
       recorded = json.load(f)
     assert (recorded['seed'], recorded['env_seed'], recorded['eval_env_seed']) == (
         spec.seed, spec.env_seed, spec.eval_seed), spec.run_id
+    assert layout.recorded_seeds(recorded) == dict(  # the first format, today's names
+        agent=spec.seed, env=spec.env_seed, eval=spec.eval_seed)
+
+
+def test_recorded_seeds_read_both_formats_and_leave_out_what_is_missing():
+  assert layout.recorded_seeds({'seeds': {'agent': 1, 'env': 2, 'eval': 3}}) == {
+      'agent': 1, 'env': 2, 'eval': 3}
+  assert layout.recorded_seeds({'seed': 1, 'eval_env_seed': 3}) == {'agent': 1, 'eval': 3}
+  assert layout.recorded_seeds({'seeds': {'agent': 1}, 'seed': 9}) == {'agent': 1}
+  assert layout.recorded_seeds({'seeds': 'corrupt', 'seed': 9}) == {}
+  assert layout.recorded_seeds({}) == {}
 
 
 def test_seeds_are_distinct_across_runs_and_conditions():
