@@ -15,7 +15,6 @@ failed runs run again. The machinery (seed rule, file layout, launchers) is docu
 in the experiment package.
 """
 
-import math
 import os
 import signal
 import sys
@@ -30,17 +29,21 @@ from absl import logging
 if 'DISPLAY' not in os.environ:
   os.environ.setdefault('MUJOCO_GL', 'egl')
 
-from agents import config as ppo_config  # pylint: disable=g-import-not-at-top,wrong-import-position
+# pylint: disable=g-import-not-at-top,wrong-import-position
+import hand_suite
+from agents import config as ppo_config
+from experiment import config as config_lib
+# pylint: enable=g-import-not-at-top,wrong-import-position
 
 _DOMAIN = flags.DEFINE_string(
-    'domain', 'hand', "'hand', or any dm_control.suite domain (then --sensing=none).")
+    'domain', hand_suite.DOMAIN,
+    f"{hand_suite.DOMAIN!r}, or any dm_control.suite domain (then --sensing=none).")
 _TASK = flags.DEFINE_list(
     'task', ['roll'], "Task(s) of the domain: one, a comma list, or 'all'.")
 _SENSING = flags.DEFINE_list(
-    'sensing', ['none', 'touch', 'force'],
-    'Sensing levels (hand: none, touch, force and the null controls touch_null, '
-    'force_null, touch_shift, force_shift, touch_zeros, force_zeros; roll_authors: none, '
-    "touch, force). A suite domain allows only 'none', which is also its default.")
+    'sensing', list(hand_suite.SENSING_LEVELS),
+    f'Sensing levels (hand: {", ".join(hand_suite.ALL_SENSING_LEVELS)}; roll_authors: '
+    "none, touch, force). A suite domain allows only 'none', which is also its default.")
 _TASK_KWARGS = flags.DEFINE_string(
     'task_kwargs', '',
     "A grid of task conditions, e.g. 'hinge_stiffness=0,10,100;ball_mass=2.8': each "
@@ -54,7 +57,8 @@ _TOTAL_STEPS = flags.DEFINE_float(
     'Training samples per run (e.g. 1e5). Default per task: roll, roll_damped and '
     'roll_authors 1e5, roll_spring 1e6, suite tasks 1e5.')
 _SEED = flags.DEFINE_integer('seed', 0, 'Base seed; run seeds derive from it.')
-_PRESET = flags.DEFINE_enum('preset', 'paper', ppo_config.PRESETS, 'PPO hyperparameter preset.')
+_PRESET = flags.DEFINE_string(
+    'preset', 'paper', f'PPO hyperparameter preset: {", ".join(ppo_config.PRESETS)}.')
 _NORMALIZE_OBSERVATIONS = flags.DEFINE_bool(
     'normalize_observations', None,
     "Overrides the preset's normalize_observations (a running mean/std filter of the "
@@ -68,7 +72,8 @@ _WORKERS = flags.DEFINE_integer(
     'workers', None,
     'Concurrent worker processes (local) or concurrent tasks (Ray, on a cluster too). '
     'Default: the CPUs of this machine, or of the cluster with --ray_address.')
-_LAUNCHER = flags.DEFINE_enum('launcher', 'local', ['local', 'ray'], 'Where runs execute.')
+_LAUNCHER = flags.DEFINE_string(
+    'launcher', 'local', f'Where runs execute: {", ".join(config_lib.LAUNCHERS)}.')
 _RAY_ADDRESS = flags.DEFINE_string(
     'ray_address', None, "Address of an existing Ray cluster (e.g. 'auto'); --launcher=ray.")
 _EVAL_EPISODES = flags.DEFINE_integer(
@@ -82,16 +87,6 @@ _ALLOW_EXTRA = flags.DEFINE_bool(
     'allow_extra', False,
     'Accept directories in results_dir that are not a planned condition, sensing level '
     'or run (left alone by the sweep; analysed as found). Default: refuse them.')
-
-flags.register_validator('num_runs', lambda v: v >= 1, '--num_runs must be >= 1.')
-flags.register_validator('seed', lambda v: v >= 0, '--seed must be >= 0.')
-flags.register_validator('workers', lambda v: v is None or v >= 1,
-                         '--workers must be >= 1.')
-flags.register_validator('eval_episodes', lambda v: v >= 0, '--eval_episodes must be >= 0.')
-flags.register_validator('group_size', lambda v: v >= 1, '--group_size must be >= 1.')
-flags.register_validator(
-    'total_steps', lambda v: v is None or (math.isfinite(v) and v >= 1 and v == int(v)),
-    '--total_steps must be a positive integer (e.g. 1e5).')
 
 _FLAG_NAMES = ('domain', 'task', 'sensing', 'task_kwargs', 'num_runs', 'total_steps',
                'seed', 'preset', 'results_dir', 'workers', 'launcher', 'ray_address',
@@ -117,7 +112,6 @@ def run_analysis(results_dir: str, allow_extra: bool = False) -> int:
   Returns:
     0, or 1 with one line on stderr when the runs cannot be analysed (they are kept).
   """
-  from experiment import config as config_lib  # pylint: disable=g-import-not-at-top
   from experiment import lock  # pylint: disable=g-import-not-at-top
   from results import analyze  # pylint: disable=g-import-not-at-top
   print(f'analysis: results.analyze.analyze({results_dir!r}'
@@ -140,17 +134,15 @@ def main(argv):
   if len(argv) > 1:
     return _error(f'unexpected arguments: {" ".join(argv[1:])}')
   logging.set_verbosity(logging.WARNING)
-  from experiment import config as config_lib  # pylint: disable=g-import-not-at-top
   from experiment import driver  # pylint: disable=g-import-not-at-top
   from experiment import faults  # pylint: disable=g-import-not-at-top
+  from experiment import grid  # pylint: disable=g-import-not-at-top
   from experiment import layout  # pylint: disable=g-import-not-at-top
-  sensing = _SENSING.value
-  if _DOMAIN.value != config_lib.HAND_DOMAIN and not flags.FLAGS['sensing'].present:
-    sensing = ['none']
-  learner = None   # the preset's config, unless a flag overrides a field
+  # Not given, the domain's default levels (the flag's default is the hand's).
+  sensing = _SENSING.value if flags.FLAGS['sensing'].present else None
+  learner = {}   # fields of the preset's config that a flag overrides
   if _NORMALIZE_OBSERVATIONS.value is not None:
-    learner = dict(ppo_config.PPOConfig.preset(_PRESET.value).to_dict(),
-                   normalize_observations=_NORMALIZE_OBSERVATIONS.value)
+    learner['normalize_observations'] = _NORMALIZE_OBSERVATIONS.value
   try:
     config = config_lib.make_config(
         domain=_DOMAIN.value, tasks=_TASK.value, sensing=sensing,
@@ -163,8 +155,7 @@ def main(argv):
   except config_lib.SweepError as e:
     return _error(' '.join(str(e).split('\n')))
   recorded = {name: flags.FLAGS[name].value for name in _FLAG_NAMES}
-  canonical = ';'.join(f'{k}=' + ','.join(layout.format_value(v) for v in values)
-                       for k, values in config.task_kwargs)
+  canonical = grid.text(config.task_kwargs)
   if canonical != ''.join(_TASK_KWARGS.value.split()).strip(';'):
     print(f'note: --task_kwargs in its canonical spelling is {canonical!r} (keys sorted, '
           'integral numbers without a decimal point); directories, configs and tables '

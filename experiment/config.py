@@ -29,16 +29,16 @@ config.json, and a resumed sweep trains an unfinished group with the same member
 import dataclasses
 import hashlib
 import importlib.util
-import itertools
 import json
 import math
 import os
-import re
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
+import hand_suite
+
+from experiment import grid
 from experiment import layout
 
-HAND_DOMAIN = 'hand'
 LAUNCHERS = ('local', 'ray')
 DEFAULT_TOTAL_STEPS = {'roll': 100_000, 'roll_damped': 100_000, 'roll_authors': 100_000,
                        'roll_spring': 1_000_000}  # samples per run (the paper: 1e5 Task 1, 1e6 Task 2;
@@ -48,8 +48,6 @@ SEED_RULE = ('agent=u31(sha256("{seed}/{task}/{sensing}/{k}")), '
              'env=u31(sha256("{seed}/{task}/{sensing}/{k}/env")), '
              'eval=u31(sha256("{seed}/{task}/{sensing}/{k}/eval")); '
              'u31 = first 4 digest bytes, big-endian, mod 2**31')
-RESERVED_TASK_KWARGS = ('sensing', 'random')  # set by the sweep itself
-_VALUE = re.compile(r'^[A-Za-z0-9.+-]+$')
 
 
 class SweepError(Exception):
@@ -108,7 +106,8 @@ class SweepConfig:
   Attributes:
     domain: 'hand' or a dm_control suite domain.
     tasks: task names.
-    task_kwargs: the grid: (key, values) axes in sorted key order; () for none.
+    task_kwargs: the grid's axes (`experiment.grid`): (key, values) in sorted key
+      order; () for none.
     sensing: sensing levels.
     num_runs: Monte Carlo runs per (condition, sensing).
     total_steps: training samples per task.
@@ -125,7 +124,7 @@ class SweepConfig:
   """
   domain: str
   tasks: Tuple[str, ...]
-  task_kwargs: Tuple[Tuple[str, Tuple[Any, ...]], ...]
+  task_kwargs: grid.Axes
   sensing: Tuple[str, ...]
   num_runs: int
   total_steps: Dict[str, int]
@@ -141,19 +140,13 @@ class SweepConfig:
 
   def conditions(self) -> List[Tuple[str, Dict[str, Any], str]]:
     """Returns (task, task_kwargs, condition_dir) for every task and grid point."""
-    keys = [k for k, _ in self.task_kwargs]
-    out = []
-    for task in self.tasks:
-      for values in itertools.product(*[v for _, v in self.task_kwargs]):
-        kwargs = dict(zip(keys, values))
-        out.append((task, kwargs, layout.condition_dir(task_dir_name(self.domain, task),
-                                                       kwargs)))
-    return out
+    return [(task, kwargs, layout.condition_dir(task_dir_name(self.domain, task), kwargs))
+            for task in self.tasks for kwargs in grid.points(self.task_kwargs)]
 
 
 def task_dir_name(domain: str, task: str) -> str:
   """Returns `task` for the hand domain, `<domain>_<task>` for a suite domain."""
-  return task if domain == HAND_DOMAIN else f'{domain}_{task}'
+  return task if domain == hand_suite.DOMAIN else f'{domain}_{task}'
 
 
 def derive_seed(base_seed: int, condition: str, sensing: str, index: int,
@@ -194,119 +187,32 @@ def split_list(value) -> List[str]:
 def valid_domains() -> Tuple[str, ...]:
   """Returns 'hand' followed by the dm_control suite domains."""
   from dm_control import suite  # pylint: disable=g-import-not-at-top
-  return (HAND_DOMAIN,) + tuple(sorted(suite.TASKS_BY_DOMAIN))
+  return (hand_suite.DOMAIN,) + tuple(sorted(suite.TASKS_BY_DOMAIN))
 
 
 def domain_tasks(domain: str) -> Tuple[str, ...]:
   """Returns the task names of a domain ('hand' or a suite domain)."""
-  if domain == HAND_DOMAIN:
-    import hand_suite  # pylint: disable=g-import-not-at-top
-    return tuple(t for d, t in hand_suite.ALL_TASKS if d == HAND_DOMAIN)
+  if domain == hand_suite.DOMAIN:
+    return hand_suite.TASKS_BY_DOMAIN[domain]
   from dm_control import suite  # pylint: disable=g-import-not-at-top
   return tuple(suite.TASKS_BY_DOMAIN[domain])
 
 
 def sensing_levels(domain: str) -> Tuple[str, ...]:
   """Returns the valid sensing levels of a domain (null levels included)."""
-  if domain == HAND_DOMAIN:
-    import hand_suite  # pylint: disable=g-import-not-at-top
-    return tuple(getattr(hand_suite, 'ALL_SENSING_LEVELS', hand_suite.SENSING_LEVELS))
+  if domain == hand_suite.DOMAIN:
+    return hand_suite.ALL_SENSING_LEVELS
   return ('none',)
 
 
 def default_sensing(domain: str) -> Tuple[str, ...]:
   """Returns the default levels: the paper's three for the hand, 'none' for a suite."""
-  if domain == HAND_DOMAIN:
-    import hand_suite  # pylint: disable=g-import-not-at-top
-    return tuple(hand_suite.SENSING_LEVELS)
+  if domain == hand_suite.DOMAIN:
+    return hand_suite.SENSING_LEVELS
   return ('none',)
 
 
-def valid_task_kwargs(domain: str) -> Tuple[str, ...]:
-  """Returns the task keyword arguments a sweep may set (none for suite domains)."""
-  if domain != HAND_DOMAIN:
-    return ()
-  import hand_suite  # pylint: disable=g-import-not-at-top
-  names = getattr(hand_suite, 'TASK_KWARGS', ())
-  return tuple(n for n in names if n not in RESERVED_TASK_KWARGS)
-
-
-def parse_value(text: str) -> Any:
-  """Parses one task keyword value: an int, a float, true/false, none, or a word.
-
-  Numbers come out canonical (`layout.canonical_value`): `1.0` and `1e0` give the
-  int 1, so the value a run records is spelled as its directory name spells it.
-  """
-  for kind in (int, float):
-    try:
-      value = kind(text)
-    except ValueError:
-      continue
-    if kind is float and not math.isfinite(value):
-      break
-    return layout.canonical_value(value)
-  if text.lower() in ('true', 'false'):
-    return text.lower() == 'true'
-  if text.lower() == 'none':
-    return None
-  return text
-
-
-def parse_task_kwargs(text: Optional[str], domain: str = HAND_DOMAIN
-                      ) -> Tuple[Tuple[str, Tuple[Any, ...]], ...]:
-  """Parses `key=v1,v2;key2=v3` into grid axes, in sorted key order.
-
-  Args:
-    text: the --task_kwargs value ('' or None for no grid).
-    domain: the sweep's domain (only the hand domain takes task keywords).
-
-  Returns:
-    ((key, (value, ...)), ...), each axis's values unique in the given order.
-
-  Raises:
-    SweepError: malformed text, unknown or reserved key, or a value that cannot name
-      a directory; the message names the valid keys.
-  """
-  if not text or not text.strip():
-    return ()
-  valid = valid_task_kwargs(domain)
-  choices = ', '.join(valid) if valid else '(none)'
-  where = f' for domain {domain!r}' if domain != HAND_DOMAIN else ''
-  axes = {}
-  for item in text.split(';'):
-    item = item.strip()
-    if not item:
-      continue
-    key, sep, values = item.partition('=')
-    key = key.strip()
-    if not sep or not key:
-      raise SweepError(f'Bad --task_kwargs item {item!r}: expected key=v1,v2 (items '
-                       'separated by ";").')
-    if key in RESERVED_TASK_KWARGS:
-      raise SweepError(f'--task_kwargs may not set {key!r} (the sweep sets it; use '
-                       f'--sensing/--seed); valid keys{where}: {choices}.')
-    if key not in valid:
-      raise SweepError(f'Unknown --task_kwargs key {key!r}; valid keys{where}: '
-                       f'{choices}.')
-    if key in axes:
-      raise SweepError(f'--task_kwargs sets {key!r} twice.')
-    parsed, names = [], []
-    for raw in split_list(values):
-      if not _VALUE.match(raw):
-        raise SweepError(f'Bad --task_kwargs value {raw!r} for {key}: use letters, '
-                         'digits, ".", "+" or "-".')
-      value = parse_value(raw)
-      name = layout.format_value(value)
-      if name not in names:
-        names.append(name)
-        parsed.append(value)
-    if not parsed:
-      raise SweepError(f'--task_kwargs item {item!r} has no values.')
-    axes[key] = tuple(parsed)
-  return tuple(sorted(axes.items()))
-
-
-def make_config(domain: str = HAND_DOMAIN,
+def make_config(domain: str = hand_suite.DOMAIN,
                 tasks='roll',
                 sensing=None,
                 num_runs: int = 10,
@@ -339,8 +245,10 @@ def make_config(domain: str = HAND_DOMAIN,
     launcher: one of `LAUNCHERS`.
     ray_address: an existing Ray cluster's address (launcher 'ray' only).
     group_size: runs trained together in one worker, >= 1.
-    task_kwargs: the grid, as --task_kwargs text or parsed axes; None for none.
-    ppo_config: a full learner config dict overriding the preset's (from Python only).
+    task_kwargs: the grid (`experiment.grid`): --task_kwargs text, or {key: value or
+      list of values}; None for none.
+    ppo_config: learner config fields overriding the preset's (a whole config dict,
+      or some of its fields); None for the preset's.
 
   Returns:
     The validated configuration.
@@ -348,9 +256,9 @@ def make_config(domain: str = HAND_DOMAIN,
   Raises:
     SweepError: any invalid value; the message names the valid choices.
   """
-  from hand_suite import environment as hand_env  # pylint: disable=g-import-not-at-top
-  if hand_env.untested_pair():  # every domain's physics comes from the same stack
-    raise SweepError(hand_env.untested_pair())
+  untested = hand_suite.environment.untested_pair()
+  if untested:  # every domain's physics comes from the same stack
+    raise SweepError(untested)
   domains = valid_domains()
   if domain not in domains:
     raise SweepError(f'Unknown --domain {domain!r}; valid domains: {", ".join(domains)}.')
@@ -368,7 +276,8 @@ def make_config(domain: str = HAND_DOMAIN,
       default_sensing(domain))
   bad = [s for s in sensing_list if s not in levels]
   if not sensing_list or bad:
-    note = '' if domain == HAND_DOMAIN else ' (a dm_control suite domain has no touch sensing)'
+    note = '' if domain == hand_suite.DOMAIN else (
+        ' (a dm_control suite domain has no touch sensing)')
     errors.append(f'Unknown --sensing {",".join(bad) or repr(sensing)} for domain '
                   f'{domain!r}{note}; valid levels: {", ".join(levels)}.')
   if not _is_int(num_runs) or num_runs < 1:
@@ -385,13 +294,12 @@ def make_config(domain: str = HAND_DOMAIN,
   cfg_dict = None
   if preset not in learner.PRESETS:
     errors.append(f'Unknown --preset {preset!r}; valid presets: {", ".join(learner.PRESETS)}.')
-  elif ppo_config is not None:
+  else:
     try:
-      cfg_dict = learner.PPOConfig.from_dict(dict(ppo_config)).to_dict()
+      cfg_dict = learner.PPOConfig.from_dict(dict(
+          learner.PPOConfig.preset(preset).to_dict(), **(ppo_config or {}))).to_dict()
     except (TypeError, ValueError) as e:
       errors.append(f'ppo_config: {e}')
-  else:
-    cfg_dict = learner.PPOConfig.preset(preset).to_dict()
   if not _is_int(eval_episodes) or eval_episodes < 0:
     errors.append(f'--eval_episodes must be an integer >= 0, got {eval_episodes!r}.')
   if workers is None and not (launcher == 'ray' and ray_address):
@@ -408,12 +316,8 @@ def make_config(domain: str = HAND_DOMAIN,
   if not _is_int(group_size) or group_size < 1:
     errors.append(f'--group_size must be an integer >= 1, got {group_size!r}.')
   try:
-    if task_kwargs is not None and not isinstance(task_kwargs, str):
-      task_kwargs = ';'.join(f'{k}=' + ','.join(layout.format_value(v) for v in (
-          vs if isinstance(vs, (list, tuple)) else [vs])) for k, vs in dict(
-              task_kwargs).items())
-    axes = parse_task_kwargs(task_kwargs, domain)
-  except SweepError as e:
+    axes = grid.axes(task_kwargs, domain)
+  except ValueError as e:
     errors.append(str(e))
     axes = ()
   if errors:
@@ -422,7 +326,7 @@ def make_config(domain: str = HAND_DOMAIN,
   for task in task_list:
     if total_steps is not None:
       steps[task] = int(total_steps)
-    elif domain == HAND_DOMAIN:
+    elif domain == hand_suite.DOMAIN:
       steps[task] = DEFAULT_TOTAL_STEPS.get(task, SUITE_DEFAULT_TOTAL_STEPS)
     else:
       steps[task] = SUITE_DEFAULT_TOTAL_STEPS

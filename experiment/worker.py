@@ -25,12 +25,12 @@ import time
 import traceback
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
+import hand_suite
 import numpy as np
 
 from experiment import faults as faults_lib
 from experiment import layout
 from experiment import provenance
-from experiment.config import HAND_DOMAIN
 from experiment.config import SEED_RULE
 from experiment.config import RunSpec
 from experiment.config import SweepError
@@ -52,8 +52,7 @@ def make_env(domain: str, task: str, task_kwargs: Mapping[str, Any], sensing: st
   Returns:
     A dm_env.Environment.
   """
-  if domain == HAND_DOMAIN:
-    import hand_suite  # pylint: disable=g-import-not-at-top
+  if domain == hand_suite.DOMAIN:
     return hand_suite.load(domain, task, task_kwargs={**dict(task_kwargs),
                                                       'sensing': sensing, 'random': random})
   from dm_control import suite  # pylint: disable=g-import-not-at-top
@@ -508,7 +507,7 @@ def _reseeded(env, seed: int):
 
 def _scale(spec: RunSpec, env) -> Optional[float]:
   """The rotation scale of a run: the control timestep for the hand tasks, else None."""
-  return float(env.control_timestep()) if spec.domain == HAND_DOMAIN else None
+  return float(env.control_timestep()) if spec.domain == hand_suite.DOMAIN else None
 
 
 def finish_run(spec: RunSpec, env, agent, history, train_time: float,
@@ -545,7 +544,7 @@ def finish_run(spec: RunSpec, env, agent, history, train_time: float,
       cpu=provenance.cpu_info(), versions=provenance.package_versions(),
       host=socket.gethostname(), summary=summary)
   time_limit = getattr(getattr(env, 'task', None), 'time_limit', None)
-  if spec.domain == HAND_DOMAIN and time_limit is not None:
+  if spec.domain == hand_suite.DOMAIN and time_limit is not None:
     config['time_limit'] = float(time_limit)   # the task's (rad/s need the trial length)
   files = {layout.EPISODES: layout.csv_text(layout.EPISODE_COLUMNS, episodes),
            layout.EVAL: layout.csv_text(layout.EVAL_COLUMNS, eval_rows),

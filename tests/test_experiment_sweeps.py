@@ -405,6 +405,11 @@ def _bad_setups(tmp_path):
 @pytest.mark.parametrize('args, words', [
     (['--num_runs=abc'], ['--num_runs']),
     (['--preset=nope'], ['paper', 'modern']),
+    (['--preset=nope', '--normalize_observations'], ['valid presets: paper, modern']),
+    (['--launcher=nope'], ['valid launchers: local, ray']),
+    (['--num_runs=0', '--group_size=0', '--seed=-1'],  # make_config's checks, all at once
+     ['--num_runs must be an integer >= 1, got 0.', '--group_size', '--seed']),
+    (['--workers=0', '--eval_episodes=-1'], ['--workers', '--eval_episodes']),
     (['--task=bogus'], ['roll', 'roll_spring', 'roll_damped']),
     (['--sensing=none,tactile'], ['force_null']),
     (['--task_kwargs=stiffness=1'], ['hinge_stiffness']),
@@ -430,7 +435,7 @@ def test_bad_input_is_one_line_before_any_work(tmp_path, args, words):
   proc = run_cli(args, cwd=str(tmp_path), timeout=120)
   assert proc.returncode == 2, proc.stdout + proc.stderr
   lines = proc.stderr.strip().splitlines()
-  assert len(lines) == 1 and lines[0].startswith('error: '), proc.stderr
+  assert len(lines) == 1 and lines[0].startswith('error: '), proc.stderr  # no traceback
   for word in words:
     assert word in lines[0], (word, lines[0])
   assert not os.path.exists(tmp_path / 'never')

@@ -22,6 +22,7 @@ from agents import ppo
 from experiment import audit
 from experiment import config as config_lib
 from experiment import driver
+from experiment import grid
 from experiment import layout
 from experiment import manifest
 from experiment import provenance
@@ -155,6 +156,50 @@ def test_bad_task_kwargs_are_one_line_errors(text, words):
     assert word in message, (word, message)
 
 
+def test_a_grid_from_python_stays_structured():
+  axes = grid.axes({'hinge_stiffness': [10.0, 1e1, 0], 'ball_mass': 2.8,
+                    'ball_observables': 'none'}, 'hand')
+  assert axes == (('ball_mass', (2.8,)), ('ball_observables', ('none',)),
+                  ('hinge_stiffness', (10, 0)))
+  assert type(axes[2][1][0]) is int  # canonical: 10.0 is 10
+  # A word stays the word it is; the text 'none' reads as None (both spell 'none').
+  assert grid.axes('ball_observables=none', 'hand') == (('ball_observables', (None,)),)
+  assert grid.points(axes) == [
+      {'ball_mass': 2.8, 'ball_observables': 'none', 'hinge_stiffness': 10},
+      {'ball_mass': 2.8, 'ball_observables': 'none', 'hinge_stiffness': 0}]
+  assert grid.points(()) == [{}]
+  assert grid.text(axes) == 'ball_mass=2.8;ball_observables=none;hinge_stiffness=10,0'
+  cfg = config_lib.make_config(task_kwargs={'hinge_stiffness': [0, 10]}, results_dir='x')
+  assert [kw for _, kw, _ in cfg.conditions()] == [{'hinge_stiffness': 0},
+                                                   {'hinge_stiffness': 10}]
+  for bad, words in (({'ball_mass': 'a/b'}, "Bad --task_kwargs value 'a/b' for ball_mass"),
+                     ({'ball_mass': []}, "sets no value of 'ball_mass'"),
+                     ({'random': 1}, 'may not set'), ({'mass': 1}, 'valid keys: ')):
+    with pytest.raises(config_lib.SweepError, match=words):
+      config_lib.make_config(task_kwargs=bad, results_dir='x')
+
+
+@pytest.mark.parametrize('kwargs, words', [
+    (dict(preset='nope'), "Unknown --preset 'nope'; valid presets: paper, modern."),
+    (dict(launcher='nope'), "Unknown --launcher 'nope'; valid launchers: local, ray."),
+    (dict(domain='nope'), "Unknown --domain 'nope'; valid domains: hand, acrobot"),
+    (dict(tasks='bogus'), 'valid tasks: roll, roll_spring, roll_damped, roll_authors'),
+    (dict(sensing='tactile'), 'valid levels: none, touch, force, touch_null'),
+    (dict(num_runs=0), '--num_runs must be an integer >= 1, got 0.'),
+    (dict(seed=-1), '--seed must be an integer >= 0, got -1.'),
+    (dict(workers=0), '--workers must be an integer >= 1, got 0.'),
+    (dict(eval_episodes=-1), '--eval_episodes must be an integer >= 0, got -1.'),
+    (dict(group_size=0), '--group_size must be an integer >= 1, got 0.'),
+    (dict(total_steps=1.5), '--total_steps must be a positive integer (e.g. 1e5), got 1.5.'),
+    (dict(total_steps=math.inf), '--total_steps must be a positive integer'),
+])
+def test_bad_settings_are_one_line_naming_the_choices(kwargs, words):
+  """make_config is the one check of every setting (the CLI prints its message)."""
+  with pytest.raises(config_lib.SweepError) as info:
+    config_lib.make_config(results_dir='unused', **kwargs)
+  assert words in str(info.value) and '\n' not in str(info.value), str(info.value)
+
+
 def test_suite_domains_take_no_task_kwargs():
   with pytest.raises(config_lib.SweepError, match='valid keys for domain'):
     config_lib.make_config(domain='cartpole', tasks='balance', sensing='none',
@@ -171,6 +216,9 @@ def test_defaults():
   from agents import ppo  # pylint: disable=g-import-not-at-top
   assert cfg.ppo_config == ppo.PPOConfig.paper().to_dict()
   assert config_lib.make_config(preset='modern').ppo_config == ppo.PPOConfig.modern().to_dict()
+  # Fields given override the preset's, the rest are the preset's own.
+  cfg = config_lib.make_config(preset='modern', ppo_config={'normalize_observations': True})
+  assert cfg.ppo_config == dict(ppo.PPOConfig.modern().to_dict(), normalize_observations=True)
 
 
 # ---------------------------------------------------------------------------------------
