@@ -34,6 +34,9 @@ from experiment import provenance
 from experiment.config import SEED_RULE
 from experiment.config import RunSpec
 from experiment.config import SweepError
+from experiment.evaluation import evaluate
+from experiment.evaluation import evaluate_batched
+from experiment.evaluation import rotation
 
 Emit = Callable[[tuple], None]
 
@@ -222,101 +225,6 @@ def describe_failure(e: BaseException, spec: RunSpec) -> Tuple[str, bool]:
             + '; not worth a rerun: change the condition'), True
   return (f'{what}; it will fail again with the same settings (see the traceback in '
           f'{layout.FAILURES})'), True
-
-
-def evaluate(agent, env, episodes: int, rotation_scale: Optional[float],
-             on_episode: Optional[Callable[[int], None]] = None) -> List[Dict[str, float]]:
-  """Runs deterministic episodes of a policy.
-
-  Args:
-    agent: has `act(observation, deterministic=True)`.
-    env: a dm_env.Environment.
-    episodes: how many episodes.
-    rotation_scale: control timestep for the hand tasks (rotation = return * it), or None.
-    on_episode: called with the episode's steps after each episode.
-
-  Returns:
-    Rows with keys episode (1-based), return, rotation_rad.
-  """
-  rows = []
-  for episode in range(1, episodes + 1):
-    timestep = env.reset()
-    total, steps = 0.0, 0
-    while not timestep.last():
-      timestep = env.step(agent.act(timestep.observation, deterministic=True))
-      total += float(timestep.reward or 0.0)
-      steps += 1
-    rows.append({'episode': episode, 'return': total,
-                 'rotation_rad': _rotation(total, rotation_scale)})
-    if on_episode is not None:
-      on_episode(steps)
-  return rows
-
-
-def evaluate_batched(agents, envs, episodes: Sequence[int], rotation_scale: Optional[float],
-                     on_episode: Optional[Callable[[int, int], None]] = None
-                     ) -> List[List[Dict[str, float]]]:
-  """`evaluate` for N trained agents at once, one batched policy forward per step.
-
-  Each env is reset and stepped exactly as `evaluate` does it alone (the same calls
-  in the same order per env), so member i's rows are `evaluate(agents[i], envs[i],
-  ...)`'s up to the rounding of the batched kernels (see `ppo.BatchedPolicy`).
-  Members whose episodes end at different steps are handled: a member whose
-  episodes are all done is no longer stepped.
-
-  Args:
-    agents: N `ppo.Agent` of one config and spec (e.g. one training group).
-    envs: N dm_env.Environments, one per agent (each its own seed).
-    episodes: N episode counts.
-    rotation_scale: as for `evaluate`.
-    on_episode: called as on_episode(member_index, steps) after each episode.
-
-  Returns:
-    N lists of rows, as `evaluate` returns them.
-  """
-  from agents import ppo  # pylint: disable=g-import-not-at-top
-  n = len(agents)
-  if len(envs) != n or len(episodes) != n:
-    raise ValueError(f'need one env and one episode count per agent: {n} agents, '
-                     f'{len(envs)} envs, {len(episodes)} episode counts')
-  policy = ppo.BatchedPolicy(agents)
-  rows = [[] for _ in range(n)]
-  timesteps, totals, steps = [None] * n, [0.0] * n, [0] * n
-
-  def start(i):
-    """Resets env i for its next episode (recording any episode that is over at once)."""
-    while len(rows[i]) < episodes[i]:
-      timesteps[i], totals[i], steps[i] = envs[i].reset(), 0.0, 0
-      if not timesteps[i].last():
-        return
-      finish(i)
-    timesteps[i] = None
-
-  def finish(i):
-    rows[i].append({'episode': len(rows[i]) + 1, 'return': totals[i],
-                    'rotation_rad': _rotation(totals[i], rotation_scale)})
-    if on_episode is not None:
-      on_episode(i, steps[i])
-
-  for i in range(n):
-    start(i)
-  while any(ts is not None for ts in timesteps):
-    actions = policy.act([None if ts is None else ts.observation for ts in timesteps])
-    for i, action in enumerate(actions):
-      if action is None:
-        continue
-      timestep = envs[i].step(action)
-      totals[i] += float(timestep.reward or 0.0)
-      steps[i] += 1
-      timesteps[i] = timestep
-      if timestep.last():
-        finish(i)
-        start(i)
-  return rows
-
-
-def _rotation(ret, scale) -> float:
-  return float(ret) * scale if scale is not None else float('nan')
 
 
 def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
@@ -520,7 +428,7 @@ def finish_run(spec: RunSpec, env, agent, history, train_time: float,
   """
   scale = _scale(spec, env)
   episodes = [{'episode': int(r['episode']), 'steps': int(r['steps']),
-               'return': float(r['return']), 'rotation_rad': _rotation(r['return'], scale),
+               'return': float(r['return']), 'rotation_rad': rotation(r['return'], scale),
                'wall_time_s': float(r['wall_time_s'])} for r in history]
   policy = agent.to_bytes()  # the policy as training left it
   returns = [r['return'] for r in episodes]

@@ -22,6 +22,7 @@ from agents import ppo
 from experiment import audit
 from experiment import config as config_lib
 from experiment import driver
+from experiment import evaluation
 from experiment import grid
 from experiment import layout
 from experiment import manifest
@@ -531,13 +532,13 @@ def test_batched_evaluation_equals_each_run_evaluated_alone():
   agents = ppo.train_batched([Reach(s) for s in range(3)], cfg, 256, [1, 2, 3])
   episodes = [4, 2, 3]  # members also run different numbers of episodes
   envs = [Reach(100 + i) for i in range(3)]
-  events = []
-  rows = worker.evaluate_batched(agents, envs, episodes, 0.01,
-                                 lambda i, n: events.append((i, n)))
+  ends = []
+  rows = evaluation.evaluate_batched(agents, envs, episodes, 0.01,
+                                     lambda i, n: ends.append((i, n)))
   lengths = []
   for i, agent in enumerate(agents):
     solo_env, solo_events = Reach(100 + i), []
-    solo = worker.evaluate(agent, solo_env, episodes[i], 0.01, solo_events.append)
+    solo = evaluation.evaluate(agent, solo_env, episodes[i], 0.01, solo_events.append)
     assert [(r['episode']) for r in rows[i]] == list(range(1, episodes[i] + 1))
     for b, s in zip(rows[i], solo, strict=True):
       assert b['return'] == pytest.approx(s['return'], abs=1e-4)
@@ -547,12 +548,12 @@ def test_batched_evaluation_equals_each_run_evaluated_alone():
     for b, s in zip(envs[i].log, solo_env.log):
       if b[0] == 'step':
         np.testing.assert_allclose(b[1], s[1], rtol=0, atol=1e-4)
-    assert [n for j, n in events if j == i] == solo_events
+    assert [n for j, n in ends if j == i] == solo_events
     lengths += solo_events
   assert len(set(lengths)) > 3  # episodes did end at different steps
   # A group of one is the solo evaluation exactly.
-  one = worker.evaluate_batched(agents[1:2], [Reach(7)], [3], None)[0]
-  alone = worker.evaluate(agents[1], Reach(7), 3, None)
+  one = evaluation.evaluate_batched(agents[1:2], [Reach(7)], [3], None)[0]
+  alone = evaluation.evaluate(agents[1], Reach(7), 3, None)
   assert [(r['episode'], r['return']) for r in one] == [
       (r['episode'], r['return']) for r in alone]
   assert all(math.isnan(r['rotation_rad']) for r in one)
