@@ -135,7 +135,6 @@ def main(argv):
     return _error(f'unexpected arguments: {" ".join(argv[1:])}')
   logging.set_verbosity(logging.WARNING)
   from experiment import driver  # pylint: disable=g-import-not-at-top
-  from experiment import faults  # pylint: disable=g-import-not-at-top
   from experiment import grid  # pylint: disable=g-import-not-at-top
   from experiment import layout  # pylint: disable=g-import-not-at-top
   # Not given, the domain's default levels (the flag's default is the hand's).
@@ -151,7 +150,6 @@ def main(argv):
         eval_episodes=_EVAL_EPISODES.value, results_dir=_RESULTS_DIR.value,
         workers=_WORKERS.value, launcher=_LAUNCHER.value, ray_address=_RAY_ADDRESS.value,
         group_size=_GROUP_SIZE.value, ppo_config=learner)
-    fault_hook = faults.parse_faults(os.environ.get(faults.FAULT_ENV_VAR))
   except config_lib.SweepError as e:
     return _error(' '.join(str(e).split('\n')))
   recorded = {name: flags.FLAGS[name].value for name in _FLAG_NAMES}
@@ -162,8 +160,7 @@ def main(argv):
           'use it.')
   signal.signal(signal.SIGTERM, _interrupt)  # a scheduler's SIGTERM stops like Ctrl-C
   try:
-    result = driver.run_sweep(config, flags=recorded, faults=fault_hook,
-                              allow_extra=_ALLOW_EXTRA.value)
+    result = driver.run_sweep(config, flags=recorded, allow_extra=_ALLOW_EXTRA.value)
   except (config_lib.SweepError, layout.LayoutError) as e:
     return _error(' '.join(str(e).split()))
   except driver.SweepInterrupted as e:

@@ -3,14 +3,16 @@
 Resumable, on local processes or a Ray cluster. One concern per module:
 
     config      the sweep's settings, the seed rule, the plan (runs and their groups)
+    grid        the task-keyword grid: its axes, points and canonical text
     layout      run-file names, canonical spelling, the file part of "finished", readers
     audit       the one rule for a finished run, and the audit of a results directory
     lock        one driver per results directory (an OS file lock)
-    manifest    the results directory's identity and its clash checks
+    manifest    the results directory's identity: read, clash checks, write
     provenance  CPU, package versions and source digest that results depend on
     cli         the command-line convention: a bad flag is one line
-    faults      test-only fault injection
     worker      the one make_env; trains, evaluates and serialises a group of runs
+    evaluation  deterministic evaluation of trained policies, alone or batched
+    events      what workers and launchers report to the driver
     launchers   local processes and Ray, both streaming each finished run back
     reaper      stops a local Ray's processes when its driver is killed
     driver      run_sweep: check, lock, audit, launch, write, one progress bar

@@ -15,10 +15,10 @@ import os
 import socket
 import sys
 import time
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Set
 
 from experiment import audit as audit_lib
-from experiment import faults as faults_lib
+from experiment import events
 from experiment import launchers
 from experiment import layout
 from experiment import lock as lock_lib
@@ -104,11 +104,29 @@ def check_conditions(config: SweepConfig) -> Dict[str, int]:
   return steps
 
 
-def audit_plan(config: SweepConfig, old: Optional[Mapping[str, Any]]) -> List[RunSpec]:
-  """Every run the results directory may hold: its manifest's plan widened by `config`."""
-  if old is None:
-    return plan_runs(config)
-  return plan_from_identity(manifest.merged_identity(config, old))
+
+@dataclasses.dataclass
+class Preflight:
+  """What a sweep found before any work (`preflight`).
+
+  Attributes:
+    recorded: the results directory's manifest (`manifest.check`), or None.
+    specs: every run this sweep plans.
+    finished: the run ids of `specs` finished earlier (kept untouched).
+    tasks: the groups to train, in scheduling order, each naming its unfinished
+      members.
+    episode_steps: {condition: control steps per episode}.
+  """
+  recorded: Optional[manifest.Recorded]
+  specs: List[RunSpec]
+  finished: Set[str]
+  tasks: List[launchers.Task]
+  episode_steps: Dict[str, int]
+
+  @property
+  def skipped(self) -> List[str]:
+    """The run ids finished earlier, in plan order."""
+    return [s.run_id for s in self.specs if s.run_id in self.finished]
 
 
 def refusal_error(results_dir: str, lines: Sequence[str]) -> str:
@@ -120,7 +138,7 @@ def refusal_error(results_dir: str, lines: Sequence[str]) -> str:
 
 
 def preflight(config: SweepConfig, episode_steps: Optional[Mapping[str, int]] = None,
-              allow_extra: bool = False):
+              allow_extra: bool = False) -> Preflight:
   """Checks everything a sweep needs before it writes or trains anything.
 
   Reads only; `run_sweep` calls it with the results directory's lock held.
@@ -131,21 +149,20 @@ def preflight(config: SweepConfig, episode_steps: Optional[Mapping[str, int]] = 
     allow_extra: accept (and leave alone) directories the plan does not name.
 
   Returns:
-    (existing manifest or None, all planned specs of this sweep, finished run ids,
-    tasks to launch, {condition: control steps per episode}).
+    The `Preflight`.
 
   Raises:
     SweepError, LayoutError: with a one-line message naming the path or setting;
       every refused run directory (`experiment.audit`) is named.
   """
-  layout.check_dir(config.results_dir, must_exist=False)
+  recorded = manifest.check(config)
   if episode_steps is None:
     episode_steps = check_conditions(config)
-  old = manifest.check(config)
   specs = plan_runs(config)
   finished = set()
   if os.path.isdir(config.results_dir):
-    wider = audit_plan(config, old)
+    # Every run the directory may hold: its manifest's plan widened by this sweep's.
+    wider = plan_from_identity(manifest.merged_identity(config, recorded))
     episode_steps = audit_lib.condition_steps(config.results_dir, wider, episode_steps)
     result = audit_lib.audit(config.results_dir, wider, episode_steps)
     lines = audit_lib.refusal_lines(result, allow_extra)
@@ -157,11 +174,10 @@ def preflight(config: SweepConfig, episode_steps: Optional[Mapping[str, int]] = 
     needed = [s.run_id for s in group if s.run_id not in finished]
     if needed:
       tasks.append(launchers.Task(specs=group, needed=needed))
-  return old, specs, finished, tasks, dict(episode_steps)
+  return Preflight(recorded, specs, finished, tasks, dict(episode_steps))
 
 
 def run_sweep(config: SweepConfig, flags: Optional[Mapping[str, Any]] = None,
-              faults: Optional[Mapping[str, str]] = None,
               log: Optional[Callable[[str], None]] = None,
               on_progress: Optional[Callable[[Dict[str, Any]], None]] = None,
               allow_extra: bool = False) -> SweepResult:
@@ -174,7 +190,6 @@ def run_sweep(config: SweepConfig, flags: Optional[Mapping[str, Any]] = None,
   Args:
     config: the sweep (from `config.make_config`).
     flags: flag values recorded in manifest.json.
-    faults: test-only faults (experiment.faults); None reads `HAND_SUITE_TEST_FAULT`.
     log: line logger; default prints above the progress bar.
     on_progress: called with the bar's `format_dict` (n, total, elapsed, rate, ...)
       after every update.
@@ -191,180 +206,261 @@ def run_sweep(config: SweepConfig, flags: Optional[Mapping[str, Any]] = None,
       are kept, and it says how many and how much unfinished work was lost.
   """
   start = time.time()
-  if faults is None:
-    faults = faults_lib.parse_faults(os.environ.get(faults_lib.FAULT_ENV_VAR))
+  log = log or _print_above_the_bar
   layout.check_dir(config.results_dir, must_exist=False)
   episode_steps = check_conditions(config)
   with lock_lib.hold(config.results_dir) as holder:
-    return _run_locked(config, flags, faults, log, on_progress, allow_extra,
-                       episode_steps, start, holder.get('previous'))
+    _stop_leftover_ray(holder.get('previous'), log)
+    plan = preflight(config, episode_steps, allow_extra)
+    _write_manifest(config, plan.recorded, flags, log)
+    _announce(config, plan, log)
+    sweep = _Sweep(config.results_dir, plan, log, on_progress)
+    interrupted = True
+    try:
+      _launch(config, plan.tasks, sweep)
+      interrupted = False
+    except KeyboardInterrupt:
+      raise sweep.interrupted() from None
+    finally:
+      sweep.close(time.time() - start, interrupted)
+    return sweep.result(time.time() - start)
 
 
-def _run_locked(config, flags, faults, log, on_progress, allow_extra, episode_steps,
-                start, previous) -> SweepResult:
-  """`run_sweep` once the results directory is locked."""
+def _print_above_the_bar(line: str) -> None:
   import tqdm  # pylint: disable=g-import-not-at-top
-  if log is None:
-    log = lambda line: tqdm.tqdm.write(line, file=sys.stdout)  # pylint: disable=unnecessary-lambda-assignment
+  tqdm.tqdm.write(line, file=sys.stdout)
+
+
+def _stop_leftover_ray(previous: Optional[Mapping[str, Any]], log) -> None:
+  """Stops the local Ray processes a killed previous driver on this host left behind."""
   if previous and previous.get('host') == socket.gethostname():
     leftover = reaper.stop(previous.get('ray_processes') or [])
     if leftover:  # its watchdog was killed too
       log(f'stopped {len(leftover)} Ray process(es) left by the previous driver of this '
           f'results_dir (pid {previous.get("pid")})')
-  old, specs, done_before, tasks, episode_steps = preflight(config, episode_steps,
-                                                            allow_extra)
-  if old is not None:
-    for line in manifest.differences_from_recorded(old):
-      log(f'warning: this machine differs from the one recorded in the manifest ({line}); '
-          'results depend on CPU and library versions.')
+
+
+def _write_manifest(config: SweepConfig, recorded: Optional[manifest.Recorded],
+                    flags: Optional[Mapping[str, Any]], log) -> None:
+  for line in manifest.differences_from_recorded(recorded):
+    log(f'warning: this machine differs from the one recorded in the manifest ({line}); '
+        'results depend on CPU and library versions.')
   try:
-    manifest.write(config, old, flags)
+    manifest.write(config, recorded, flags)
   except OSError as e:
     raise SweepError(f'cannot write {os.path.join(config.results_dir, layout.MANIFEST)}: '
                      f'{e.strerror or e}.') from e
-  skipped = [s.run_id for s in specs if s.run_id in done_before]
-  needed = {r: t for t in tasks for r in t.needed}
-  by_id = {s.run_id: s for t in tasks for s in t.specs}
-  planned = {}
-  for task in tasks:
-    spec = task.specs[0]
-    evaluation = spec.eval_episodes * episode_steps[spec.condition]
-    for s in task.specs:
-      planned[s.run_id] = s.total_steps + (evaluation if s.run_id in needed else 0)
+
+
+def _announce(config: SweepConfig, plan: Preflight, log) -> None:
+  """Logs what the sweep will do: its runs, what is kept, how it launches."""
+  needed = sum(len(t.needed) for t in plan.tasks)
+  extra = sum(len(t.specs) - len(t.needed) for t in plan.tasks)
   log(f'results_dir: {config.results_dir}')
-  extra = sum(len(t.specs) - len(t.needed) for t in tasks)
-  log(f'{len(specs)} runs: {len(skipped)} finished earlier (kept), {len(needed)} to run'
-      + (f' ({extra} finished members retrained only to keep their groups)' if extra
-         else '') + f'; launcher {config.launcher}, '
+  log(f'{len(plan.specs)} runs: {len(plan.finished)} finished earlier (kept), {needed} to '
+      'run' + (f' ({extra} finished members retrained only to keep their groups)' if extra
+               else '') + f'; launcher {config.launcher}, '
       f'{config.workers or "one per cluster CPU"} workers, group '
       f'size {config.group_size}')
-  for run_id in skipped:
+  for run_id in plan.skipped:
     log(f'skip {run_id}: finished earlier')
-  bar = tqdm.tqdm(total=sum(planned.values()), unit='sample', unit_scale=True,
-                  dynamic_ncols=True, smoothing=0, mininterval=1.0,
-                  desc=f'runs 0/{len(needed)}', file=sys.stderr)
-  counted = dict.fromkeys(planned, 0)
-  resolved = {}  # run_id -> 'finished' | 'composition' | 'failed'
-  finished, failed, repeats, tracebacks, samples = [], {}, set(), {}, [0]
-  state = dict(write_error=None, timed=False)
 
-  def advance(n):
-    bar.update(n)
-    if on_progress is not None:
-      on_progress(dict(bar.format_dict))
 
-  def fail(run_id, error, line=None, repeat=False):
-    resolved[run_id] = 'failed'
-    failed[run_id] = line or error
-    tracebacks[run_id] = error
-    if repeat:
-      repeats.add(run_id)
-    lines = error.strip().splitlines()
-    log(f'FAILED {run_id}: {line or (lines[-1] if lines else error)}')
+def _launch(config: SweepConfig, tasks: Sequence[launchers.Task], sweep: '_Sweep') -> None:
+  if tasks and config.launcher == 'ray':
+    launchers.launch_ray(tasks, config.workers, config.ray_address, config.results_dir,
+                         sweep.handle, sweep.stopped)
+  elif tasks:
+    launchers.launch_local(tasks, config.workers, sweep.handle, sweep.stopped)
 
-  def handle(event):
-    kind = event[0]
-    if kind == 'progress':
-      _, counts, seconds = event
-      if seconds is not None and not state['timed']:
-        # Time the rate from the start of training, not of the sweep: worker start-up
-        # and compilation would otherwise inflate the first estimates of the ETA.
-        bar.start_t = max(bar.start_t, time.time() - float(seconds))
-        state['timed'] = True
-      total = 0
-      for run_id, n in counts.items():
-        n = max(0, min(int(n), planned[run_id] - counted[run_id]))
-        counted[run_id] += n
-        total += n
-      advance(total)
+
+class ProgressBar:
+  """One bar over all the samples a sweep will do, in training and evaluation.
+
+  Each run's samples are counted up to its plan (a run retried alone after its group
+  failed is not counted twice); a run that fails takes its uncounted samples out of
+  the total.
+
+  Attributes:
+    counted: {run_id: samples counted so far}.
+  """
+
+  def __init__(self, planned: Mapping[str, int], runs: int,
+               on_progress: Optional[Callable[[Dict[str, Any]], None]] = None):
+    """Opens the bar.
+
+    Args:
+      planned: {run_id: samples}: training for every member of a launched group,
+        and evaluation too for the members it writes.
+      runs: how many runs the sweep writes (the 'runs i/n' description).
+      on_progress: called with the bar's `format_dict` after every update.
+    """
+    import tqdm  # pylint: disable=g-import-not-at-top
+    self._planned = dict(planned)
+    self.counted = dict.fromkeys(self._planned, 0)
+    self._on_progress = on_progress
+    self._timed = False
+    self._bar = tqdm.tqdm(total=sum(self._planned.values()), unit='sample',
+                          unit_scale=True, dynamic_ncols=True, smoothing=0,
+                          mininterval=1.0, desc=f'runs 0/{runs}', file=sys.stderr)
+
+  def count(self, samples: Mapping[str, int], seconds: Optional[float] = None) -> None:
+    """Adds samples per run; `seconds` since training started times the rate."""
+    if seconds is not None and not self._timed:
+      # Time the rate from the start of training, not of the sweep: worker start-up
+      # and compilation would otherwise inflate the first estimates of the ETA.
+      self._bar.start_t = max(self._bar.start_t, time.time() - float(seconds))
+      self._timed = True
+    total = 0
+    for run_id, n in samples.items():
+      n = max(0, min(int(n), self._planned[run_id] - self.counted[run_id]))
+      self.counted[run_id] += n
+      total += n
+    self._advance(total)
+
+  def complete(self, run_id: str) -> None:
+    """Counts the rest of a finished run's planned samples."""
+    remaining = self._planned[run_id] - self.counted[run_id]
+    self.counted[run_id] = self._planned[run_id]
+    self._advance(remaining)
+
+  def drop(self, run_id: str) -> None:
+    """Takes a failed run's uncounted samples out of the total."""
+    self._bar.total -= self._planned[run_id] - self.counted[run_id]
+
+  def describe(self, done: int, runs: int, failed: int) -> None:
+    """Shows 'runs done/runs' (and how many failed)."""
+    self._bar.set_description(f'runs {done}/{runs}' + (f' ({failed} failed)' if failed
+                                                       else ''))
+    self._bar.refresh()
+
+  def close(self) -> None:
+    self._bar.close()
+
+  def _advance(self, n: int) -> None:
+    self._bar.update(n)
+    if self._on_progress is not None:
+      self._on_progress(dict(self._bar.format_dict))
+
+
+class _Sweep:
+  """The driver's side of a launched sweep: it writes each run as its result arrives,
+  records failures and counts progress (`handle` receives every event)."""
+
+  def __init__(self, results_dir: str, plan: Preflight, log, on_progress):
+    self._dir, self._log = results_dir, log
+    self._skipped = plan.skipped
+    self._specs = {s.run_id: s for t in plan.tasks for s in t.specs}
+    self._needed = dict.fromkeys(r for t in plan.tasks for r in t.needed)  # ordered
+    self._resolved = {}  # run_id -> 'finished' | 'composition' | 'failed'
+    self.finished, self.failed, self.samples = [], {}, 0
+    self._repeats, self._tracebacks = set(), {}
+    self.write_error = None  # the first; no new group starts after it
+    planned = {}
+    for task in plan.tasks:
+      spec = task.specs[0]
+      evaluation = spec.eval_episodes * plan.episode_steps[spec.condition]
+      for s in task.specs:
+        planned[s.run_id] = s.total_steps + (evaluation if s.run_id in self._needed else 0)
+    self.bar = ProgressBar(planned, len(self._needed), on_progress)
+
+  def stopped(self) -> bool:
+    """Whether to start no new group (after a write error)."""
+    return self.write_error is not None
+
+  def handle(self, event: events.Event) -> None:
+    """Takes one worker or launcher event."""
+    if isinstance(event, events.Progress):
+      self.bar.count(event.samples, event.seconds)
       return
-    if kind == 'result':
-      result = event[1]
-      run_id = result['run_id']
-      path = by_id[run_id].run_dir(config.results_dir)
-      try:
-        layout.write_run(path, result['files'])
-      except OSError as e:
-        message = f'cannot write {path}: {e.strerror or e}'
-        state['write_error'] = state['write_error'] or message
-        fail(run_id, message)
-      except layout.LayoutError as e:
-        fail(run_id, str(e), repeat=True)
-      else:
-        resolved[run_id] = 'finished'
-        finished.append(run_id)
-        s = result['summary']
-        samples[0] += int(s['train_samples'])
-        log(f'done {run_id}: final return {s["final_return"]:.4g}, mean eval return '
-            f'{s["mean_eval_return"]:.4g}, train {s["train_wall_time_s"]:.1f} s')
-        advance(planned[run_id] - counted[run_id])
-        counted[run_id] = planned[run_id]
-    elif kind == 'failure':
-      fail(*event[1:])
-    elif kind == 'composition':
-      resolved[event[1]] = 'composition'
-    elif kind == 'group_end':
-      _, task, error = event
-      for spec in task.specs:
-        run_id = spec.run_id
-        if run_id in needed and run_id not in resolved:
-          fail(run_id, error or 'the worker returned no result for this run',
-               (error or 'the worker returned no result for this run')
-               + '; this may pass on a rerun')
-        remaining = planned[run_id] - counted[run_id]
-        if resolved.get(run_id) in ('finished', 'composition'):
-          counted[run_id] = planned[run_id]
-          advance(remaining)
-        else:
-          bar.total -= remaining
-    bar.set_description(f'runs {len(finished) + len(failed)}/{len(needed)}'
-                        + (f' ({len(failed)} failed)' if failed else ''))
-    bar.refresh()
+    if isinstance(event, events.Result):
+      self._write(event)
+    elif isinstance(event, events.Failure):
+      self._fail(event.run_id, event.error, event.line, event.repeats)
+    elif isinstance(event, events.Composition):
+      self._resolved[event.run_id] = 'composition'
+    elif isinstance(event, events.GroupEnd):
+      self._end_group(event)
+    self.bar.describe(len(self.finished) + len(self.failed), len(self._needed),
+                      len(self.failed))
 
-  stopped = lambda: state['write_error'] is not None  # pylint: disable=unnecessary-lambda-assignment
-  interrupted = True
-  try:
-    if tasks and config.launcher == 'ray':
-      launchers.launch_ray(tasks, config.workers, config.ray_address, config.results_dir,
-                           faults, handle, stopped)
-    elif tasks:
-      launchers.launch_local(tasks, config.workers, faults, handle, stopped)
-    interrupted = False
-  except KeyboardInterrupt:
-    unfinished = [r for r, n in counted.items()
-                  if n and resolved.get(r) not in ('finished', 'composition')]
-    raise SweepInterrupted(kept=len(skipped) + len(finished), written=len(finished),
-                           lost_samples=sum(counted[r] for r in unfinished),
-                           unfinished=len([r for r in unfinished if r in needed])
-                           ) from None
-  finally:
-    bar.close()
+  def _write(self, result: events.Result) -> None:
+    run_id = result.run_id
+    path = self._specs[run_id].run_dir(self._dir)
     try:
-      manifest.record_end(config.results_dir, time.time() - start, len(finished),
-                          len(failed), samples[0], interrupted)
+      layout.write_run(path, result.files)
+    except OSError as e:
+      message = f'cannot write {path}: {e.strerror or e}'
+      self.write_error = self.write_error or message
+      self._fail(run_id, message)
+    except layout.LayoutError as e:
+      self._fail(run_id, str(e), repeats=True)
+    else:
+      self._resolved[run_id] = 'finished'
+      self.finished.append(run_id)
+      s = result.summary
+      self.samples += int(s['train_samples'])
+      self._log(f'done {run_id}: final return {s["final_return"]:.4g}, mean eval return '
+                f'{s["mean_eval_return"]:.4g}, train {s["train_wall_time_s"]:.1f} s')
+      self.bar.complete(run_id)
+
+  def _fail(self, run_id: str, error: str, line: Optional[str] = None,
+            repeats: bool = False) -> None:
+    self._resolved[run_id] = 'failed'
+    self.failed[run_id] = line or error
+    self._tracebacks[run_id] = error
+    if repeats:
+      self._repeats.add(run_id)
+    lines = error.strip().splitlines()
+    self._log(f'FAILED {run_id}: {line or (lines[-1] if lines else error)}')
+
+  def _end_group(self, end: events.GroupEnd) -> None:
+    for run_id in end.run_ids:
+      if run_id in self._needed and run_id not in self._resolved:
+        reason = end.error or 'the worker returned no result for this run'
+        self._fail(run_id, reason, reason + '; this may pass on a rerun')
+      if self._resolved.get(run_id) in ('finished', 'composition'):
+        self.bar.complete(run_id)
+      else:
+        self.bar.drop(run_id)
+
+  def interrupted(self) -> SweepInterrupted:
+    """What an interrupt now keeps and loses."""
+    unfinished = [r for r, n in self.bar.counted.items()
+                  if n and self._resolved.get(r) not in ('finished', 'composition')]
+    return SweepInterrupted(kept=len(self._skipped) + len(self.finished),
+                            written=len(self.finished),
+                            lost_samples=sum(self.bar.counted[r] for r in unfinished),
+                            unfinished=len([r for r in unfinished if r in self._needed]))
+
+  def close(self, wall_time_s: float, interrupted: bool) -> None:
+    """Closes the bar; records how the sweep ended in its manifest, and every failed
+    run's full error text in failures.log."""
+    self.bar.close()
+    try:
+      manifest.record_end(self._dir, wall_time_s, len(self.finished), len(self.failed),
+                          self.samples, interrupted)
     except (OSError, ValueError, KeyError, IndexError) as e:
-      log(f'warning: could not record the end of this sweep in its manifest: {e}')
-    if tracebacks:
-      _write_failures(config.results_dir, tracebacks, log)
-  for run_id in needed:
-    if run_id not in resolved:
-      failed[run_id] = 'not started: the sweep stopped after a write error'
-  result = SweepResult(results_dir=config.results_dir, skipped=skipped, finished=finished,
-                       failed=failed, wall_time_s=time.time() - start,
-                       samples=samples[0], write_error=state['write_error'],
-                       repeats=sorted(repeats))
-  log(f'sweep: {len(finished)} runs finished, {len(failed)} failed, {len(skipped)} kept, '
-      f'in {result.wall_time_s:.1f} s ({result.samples_per_s:.0f} training samples/s '
-      'overall)')
-  return result
+      self._log(f'warning: could not record the end of this sweep in its manifest: {e}')
+    if self._tracebacks:
+      path = os.path.join(self._dir, layout.FAILURES)
+      text = ''.join(f'=== {run_id}\n{error.rstrip()}\n\n'
+                     for run_id, error in sorted(self._tracebacks.items()))
+      try:
+        layout.atomic_write(path, text)
+      except OSError as e:
+        self._log(f'warning: could not write {path}: {e.strerror or e}')
 
-
-def _write_failures(results_dir: str, tracebacks: Mapping[str, str], log) -> None:
-  """Writes every failed run's full error text to results_dir/failures.log."""
-  path = os.path.join(results_dir, layout.FAILURES)
-  text = ''.join(f'=== {run_id}\n{error.rstrip()}\n\n'
-                 for run_id, error in sorted(tracebacks.items()))
-  try:
-    layout.atomic_write(path, text)
-  except OSError as e:
-    log(f'warning: could not write {path}: {e.strerror or e}')
+  def result(self, wall_time_s: float) -> SweepResult:
+    """The `SweepResult` (runs never started after a write error count as failed)."""
+    for run_id in self._needed:
+      if run_id not in self._resolved:
+        self.failed[run_id] = 'not started: the sweep stopped after a write error'
+    result = SweepResult(results_dir=self._dir, skipped=self._skipped,
+                         finished=self.finished, failed=self.failed,
+                         wall_time_s=wall_time_s, samples=self.samples,
+                         write_error=self.write_error, repeats=sorted(self._repeats))
+    self._log(f'sweep: {len(self.finished)} runs finished, {len(self.failed)} failed, '
+              f'{len(self._skipped)} kept, in {result.wall_time_s:.1f} s '
+              f'({result.samples_per_s:.0f} training samples/s overall)')
+    return result

@@ -1,21 +1,27 @@
 """Test-only fault injection, so the tests can make real runs fail in real workers.
 
-The environment variable `HAND_SUITE_TEST_FAULT` (read by the driver, passed to the
-workers) is a comma list of `<condition>/<sensing>/<k>:<kind>`, e.g.
-`roll/none/1:raise,roll/force/0:exit`. `raise` makes that run's training env raise
-`RuntimeError` on its first step; `exit` makes the worker process that holds the run
-call `os._exit(3)` before training; `stall` makes the worker wait (up to
-`STALL_SECONDS`) before it hands back that run's result, so a test can interrupt a
-sweep between two runs of one group (their evaluation is batched, so they finish
-together). Not for normal use.
+The worker's group runner calls `inject` once, on the events it hands back; nothing
+else in the package knows of faults. The environment variable `HAND_SUITE_TEST_FAULT`
+(which worker processes, local or Ray, inherit from the driver) is a comma list of
+`<condition>/<sensing>/<k>:<kind>`, e.g. `roll/none/1:raise,roll/none/2:exit`:
+
+- `raise`: the group's training raises `InjectedFault` at its first progress report
+  (after its first update) while that run is a member, so the worker retries the other
+  members alone, as after any failure, and that run fails;
+- `exit`: the worker process that holds the run ends at once, with exit code 3, before
+  training;
+- `stall`: the worker waits (up to `STALL_SECONDS`) before it hands back that run's
+  result, so a test can interrupt a sweep between two runs of one group (their
+  evaluation is batched, so they finish together).
+
+Not for normal use.
 """
 
 import os
 import time
-from typing import Dict, Mapping, Optional
+from typing import Any, Callable, Collection, Dict, Optional
 
-import dm_env
-
+from experiment import events
 from experiment.config import SweepError
 from experiment.config import split_list
 
@@ -25,8 +31,13 @@ FAULT_EXIT_CODE = 3
 STALL_SECONDS = 600
 
 
-def parse_faults(text: Optional[str]) -> Dict[str, str]:
-  """Parses the fault hook.
+class InjectedFault(OSError):
+  """The error of fault kind 'raise': one from outside the run, as a lost disk would
+  raise, so the run's failure may pass on a rerun (without the fault, it does)."""
+
+
+def parse(text: Optional[str]) -> Dict[str, str]:
+  """Parses the fault list.
 
   Args:
     text: e.g. 'roll/none/1:raise,roll/force/0:exit', or None/empty.
@@ -47,47 +58,29 @@ def parse_faults(text: Optional[str]) -> Dict[str, str]:
   return faults
 
 
-def exit_if_faulted(run_ids, faults: Mapping[str, str]) -> None:
-  """Ends this process at once (exit code 3) if one of `run_ids` has an 'exit' fault."""
-  if any(faults.get(r) == 'exit' for r in run_ids):
+def inject(needed: Collection[str], emit: Callable[[Any], None]) -> Callable[[Any], None]:
+  """Applies the faults `HAND_SUITE_TEST_FAULT` sets on a group's needed runs.
+
+  Args:
+    needed: the run ids the group trains to hand back.
+    emit: the group's event sink.
+
+  Returns:
+    `emit` itself when no needed run has a fault; else `emit` wrapped so that it
+    raises or stalls as the faults say. An 'exit' fault ends the process here.
+  """
+  faults = {r: k for r, k in parse(os.environ.get(FAULT_ENV_VAR)).items() if r in needed}
+  if not faults:
+    return emit
+  if 'exit' in faults.values():
     os._exit(FAULT_EXIT_CODE)  # pylint: disable=protected-access
 
-
-def stall() -> None:
-  """Waits `STALL_SECONDS` (fault kind 'stall'; the test interrupts the sweep meanwhile)."""
-  time.sleep(STALL_SECONDS)
-
-
-class InjectedFault(RuntimeError):
-  """The error of fault kind 'raise' (one a rerun without the fault does not repeat)."""
-
-
-class FaultyEnv(dm_env.Environment):
-  """Delegates to a wrapped env, except that step() raises (fault kind 'raise')."""
-
-  def __init__(self, env, run_id):
-    self._env, self._run_id = env, run_id
-
-  def reset(self):
-    return self._env.reset()
-
-  def step(self, action):
-    raise InjectedFault(f'test fault injected into run {self._run_id} ({FAULT_ENV_VAR})')
-
-  def observation_spec(self):
-    return self._env.observation_spec()
-
-  def action_spec(self):
-    return self._env.action_spec()
-
-  def reward_spec(self):
-    return self._env.reward_spec()
-
-  def discount_spec(self):
-    return self._env.discount_spec()
-
-  def control_timestep(self):
-    return self._env.control_timestep()
-
-  def close(self):
-    self._env.close()
+  def faulty(event):
+    if isinstance(event, events.Progress):
+      for run_id in event.samples:
+        if faults.get(run_id) == 'raise':
+          raise InjectedFault(f'test fault injected into run {run_id} ({FAULT_ENV_VAR})')
+    if isinstance(event, events.Result) and faults.get(event.run_id) == 'stall':
+      time.sleep(STALL_SECONDS)
+    emit(event)
+  return faulty

@@ -1,10 +1,10 @@
 """Launchers: run planned groups on local processes or on Ray, streaming their events.
 
 Both launchers take a list of `Task`s and call `handle(event)` in the driver's process
-for every worker event (see experiment.worker) as soon as it happens, so each run's
+for every worker event (`experiment.events`) as soon as it happens, so each run's
 files reach the driver when that run finishes, and progress arrives after every update
-of training and every evaluation episode. When a task ends they call
-`handle(('group_end', task, error))`, error None or a one-line reason (a dead worker
+of training and every evaluation episode. When a task ends they send
+`events.GroupEnd(run_ids, error)`, error None or a one-line reason (a dead worker
 process, a failed Ray task). At most `workers` tasks run at once, locally and on a
 cluster alike; no new task starts once `stopped()` is true.
 """
@@ -16,8 +16,9 @@ import multiprocessing.connection
 import os
 import signal
 import traceback
-from typing import Callable, List, Mapping, Optional, Sequence
+from typing import Callable, List, Optional, Sequence, Tuple
 
+from experiment import events
 from experiment import lock as lock_lib
 from experiment import provenance
 from experiment import reaper
@@ -25,7 +26,7 @@ from experiment import worker
 from experiment.config import RunSpec
 from experiment.config import SweepError
 
-Handle = Callable[[tuple], None]
+Handle = Callable[[events.Event], None]
 
 
 @dataclasses.dataclass
@@ -40,9 +41,13 @@ class Task:
   needed: List[str]
 
   @property
-  def name(self) -> str:
-    """The group's first run id, for messages."""
-    return self.specs[0].run_id
+  def run_ids(self) -> Tuple[str, ...]:
+    """The group's members."""
+    return tuple(spec.run_id for spec in self.specs)
+
+  def end(self, error: Optional[str] = None) -> events.GroupEnd:
+    """The event that this group ended (`error`: why early, in one line)."""
+    return events.GroupEnd(self.run_ids, error)
 
 
 def _never() -> bool:
@@ -53,25 +58,24 @@ def _never() -> bool:
 # Local processes.
 
 
-def _local_main(conn, specs, needed, faults):
+def _local_main(conn, specs, needed):
   """Entry point of a local worker process: sends every event down the pipe."""
   signal.signal(signal.SIGINT, signal.SIG_IGN)  # the driver handles Ctrl-C
   try:
-    worker.run_group(specs, needed, faults, conn.send)
+    worker.run_group(specs, needed, conn.send)
   except BaseException:  # pylint: disable=broad-except
-    conn.send(('crash', traceback.format_exc()))
+    conn.send(events.Crash(traceback.format_exc()))
   finally:
     conn.close()
 
 
-def launch_local(tasks: Sequence[Task], workers: int, faults: Mapping[str, str],
-                 handle: Handle, stopped: Callable[[], bool] = _never) -> None:
+def launch_local(tasks: Sequence[Task], workers: int, handle: Handle,
+                 stopped: Callable[[], bool] = _never) -> None:
   """Runs each task in its own spawned process, at most `workers` at once.
 
   Args:
     tasks: the groups, in scheduling order.
     workers: maximum concurrent processes.
-    faults: test-only faults for the workers.
     handle: receives every event in this process.
     stopped: when it returns True no further task is started.
 
@@ -87,7 +91,7 @@ def launch_local(tasks: Sequence[Task], workers: int, faults: Mapping[str, str],
         task = pending.popleft()
         receiver, sender = ctx.Pipe(duplex=False)
         process = ctx.Process(target=_local_main, daemon=True,
-                              args=(sender, task.specs, task.needed, dict(faults)))
+                              args=(sender, task.specs, task.needed))
         process.start()
         sender.close()
         active[receiver] = [process, task, None]
@@ -103,10 +107,10 @@ def launch_local(tasks: Sequence[Task], workers: int, faults: Mapping[str, str],
             error = f'worker process died (exit code {process.exitcode})'
           conn.close()
           del active[conn]
-          handle(('group_end', task, error))
+          handle(task.end(error))
           continue
-        if event[0] == 'crash':
-          entry[2] = 'worker failed: ' + event[1].strip().splitlines()[-1]
+        if isinstance(event, events.Crash):
+          entry[2] = 'worker failed: ' + event.traceback.strip().splitlines()[-1]
         else:
           handle(event)
   except BaseException:
@@ -133,9 +137,9 @@ def _ray_excludes(results_dir: str) -> List[str]:
   return excludes
 
 
-def _ray_group(specs, needed, faults):
+def _ray_group(specs, needed):
   """The Ray task: a streaming generator of the group's events."""
-  yield from worker.iter_group(specs, needed, faults)
+  yield from worker.iter_group(specs, needed)
 
 
 def _ray_probe():
@@ -177,7 +181,7 @@ def check_cluster(ray, expected: Optional[dict] = None) -> None:
 
 
 def launch_ray(tasks: Sequence[Task], workers: Optional[int], address: Optional[str],
-               results_dir: str, faults: Mapping[str, str], handle: Handle,
+               results_dir: str, handle: Handle,
                stopped: Callable[[], bool] = _never) -> None:
   """Runs each task as a Ray streaming-generator task, at most `workers` at once.
 
@@ -191,7 +195,6 @@ def launch_ray(tasks: Sequence[Task], workers: Optional[int], address: Optional[
     workers: maximum concurrent tasks (None: one per CPU of the cluster).
     address: a Ray cluster address, or None for a local Ray.
     results_dir: kept out of the working_dir upload.
-    faults: test-only faults for the workers.
     handle: receives every event in the driver.
     stopped: when it returns True no further task is submitted.
 
@@ -230,7 +233,7 @@ def launch_ray(tasks: Sequence[Task], workers: Optional[int], address: Optional[
       while active or (pending and not stopped()):
         while pending and len(active) < workers and not stopped():
           task = pending.popleft()
-          active[remote.remote(task.specs, task.needed, dict(faults))] = task
+          active[remote.remote(task.specs, task.needed)] = task
         ready, _ = ray.wait(list(active), num_returns=1, timeout=1.0)
         for generator in ready:
           task = active[generator]
@@ -238,15 +241,15 @@ def launch_ray(tasks: Sequence[Task], workers: Optional[int], address: Optional[
             ref = next(generator)
           except StopIteration:
             del active[generator]
-            handle(('group_end', task, None))
+            handle(task.end())
             continue
           try:
             event = ray.get(ref)
           except Exception as e:  # pylint: disable=broad-except
             del active[generator]
             text = str(e).strip().splitlines()
-            handle(('group_end', task, f'Ray task failed: {type(e).__name__}'
-                    + (f': {text[-1]}' if text else '')))
+            handle(task.end(f'Ray task failed: {type(e).__name__}'
+                            + (f': {text[-1]}' if text else '')))
             continue
           handle(event)
     except BaseException:

@@ -389,7 +389,9 @@ def recorded_seeds(config: Mapping[str, Any]) -> Dict[str, Any]:
 
 
 def read_manifest(results_dir: str) -> Dict[str, Any]:
-  """Reads a results directory's manifest.json.
+  """Reads a results directory's manifest.json as a JSON object.
+
+  `experiment.manifest.read` reads it through this and checks what it says.
 
   Args:
     results_dir: the sweep's directory.

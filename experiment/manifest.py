@@ -8,8 +8,12 @@ refused with a message that names each differing field.
 
 Format 1 (the committed reference results) has no learner config and no group size in
 its `config`: they are taken from its flags and its runs' config.json.
+
+A sweep calls `check` (read, and refuse a clash) before any work, then `write` (widen)
+and, at its end, `record_end`; the analysis calls `read`.
 """
 
+import dataclasses
 import datetime
 import glob
 import json
@@ -29,6 +33,36 @@ from experiment.config import task_dir_name
 
 FORMAT = 2
 FIXED_FIELDS = ('domain', 'preset', 'seed', 'seed_rule', 'eval_episodes', 'group_size')
+
+
+@dataclasses.dataclass(frozen=True)
+class Recorded:
+  """A results directory's manifest, read and checked (`read`).
+
+  Attributes:
+    manifest: manifest.json's contents.
+    identity: the experiment it records (`existing_identity`: format 1 read as 2).
+  """
+  manifest: Dict[str, Any]
+  identity: Dict[str, Any]
+
+
+def read(results_dir: str) -> Recorded:
+  """Reads and checks a results directory's manifest.json.
+
+  Args:
+    results_dir: the sweep's directory.
+
+  Returns:
+    The manifest and its identity.
+
+  Raises:
+    LayoutError: results_dir is not a directory, or its manifest is missing,
+      unreadable, corrupt, of an unknown format, or has a field missing or of the
+      wrong type (one line naming it).
+  """
+  manifest = layout.read_manifest(results_dir)
+  return Recorded(manifest, existing_identity(results_dir, manifest))
 
 
 def identity(config: SweepConfig) -> Dict[str, Any]:
@@ -202,20 +236,22 @@ def _merge(old: Mapping[str, Any], new: Dict[str, Any]) -> Dict[str, Any]:
   return merged
 
 
-def merged_identity(config: SweepConfig, old: Mapping[str, Any]) -> Dict[str, Any]:
+def merged_identity(config: SweepConfig, recorded: Optional[Recorded]) -> Dict[str, Any]:
   """The identity of a results directory once `config` has run in it (widened by its
-  tasks, conditions, levels and runs); `old` is its manifest, accepted by `check`."""
-  return _merge(existing_identity(config.results_dir, old), identity(config))
+  tasks, conditions, levels and runs); `recorded` is what `check` read, or None."""
+  if recorded is None:
+    return identity(config)
+  return _merge(recorded.identity, identity(config))
 
 
-def check(config: SweepConfig) -> Optional[Dict[str, Any]]:
+def check(config: SweepConfig) -> Optional[Recorded]:
   """Checks, without writing anything, that a sweep may use its results directory.
 
   Args:
     config: the sweep.
 
   Returns:
-    The existing manifest, or None for a new (or empty) directory.
+    The existing manifest (`read`), or None for a new (or empty) directory.
 
   Raises:
     SweepError: results_dir is (under) a file, holds another experiment (the message
@@ -238,17 +274,17 @@ def check(config: SweepConfig) -> Optional[Dict[str, Any]]:
                        f'{layout.MANIFEST} (it holds {what}); refusing to mix experiments. '
                        'Use another --results_dir.')
     return None
-  old = layout.read_manifest(results_dir)
-  found = clashes(existing_identity(results_dir, old), identity(config))
+  recorded = read(results_dir)
+  found = clashes(recorded.identity, identity(config))
   if found:
     raise SweepError(
         f'results_dir {results_dir} holds a different configuration: ' +
         '; '.join(found) + '. Use another --results_dir, or rerun with the original '
         'values to resume.')
-  return old
+  return recorded
 
 
-def write(config: SweepConfig, old: Optional[Mapping[str, Any]],
+def write(config: SweepConfig, recorded: Optional[Recorded],
           flags: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
   """Writes manifest.json, widened by this sweep's tasks, conditions, levels and runs.
 
@@ -257,7 +293,7 @@ def write(config: SweepConfig, old: Optional[Mapping[str, Any]],
 
   Args:
     config: the sweep (already accepted by `check`).
-    old: the existing manifest from `check`, or None.
+    recorded: the existing manifest from `check`, or None.
     flags: the command-line flag values to record.
 
   Returns:
@@ -267,11 +303,11 @@ def write(config: SweepConfig, old: Optional[Mapping[str, Any]],
     OSError: the directory or file cannot be written.
   """
   now = datetime.datetime.now().astimezone().isoformat(timespec='seconds')
-  new = identity(config)
+  new = merged_identity(config, recorded)
   created = now
   history = []
-  if old is not None:
-    new = merged_identity(config, old)
+  if recorded is not None:
+    old = recorded.manifest
     created = old.get('created', now)
     history = list(old.get('history', []))
     if old.get('format') == 1:
@@ -314,12 +350,14 @@ def record_end(results_dir: str, wall_time_s: float, runs_finished: int, runs_fa
   layout.atomic_write(path, layout.json_text(manifest))
 
 
-def differences_from_recorded(manifest: Mapping[str, Any]) -> List[str]:
+def differences_from_recorded(recorded: Optional[Recorded]) -> List[str]:
   """Lists how this machine differs from the one that wrote the manifest (CPU, versions).
 
   Results depend on both, so the driver warns when a resumed sweep mixes them.
   """
-  out = []
+  if recorded is None:
+    return []
+  manifest, out = recorded.manifest, []
   cpu, here = manifest.get('cpu'), provenance.cpu_info()
   if cpu is not None and (cpu.get('model'), cpu.get('isa_level')) != (
       here['model'], here['isa_level']):

@@ -1,18 +1,9 @@
 """The worker side: build the envs, train a group of runs, evaluate, serialise.
 
-Workers compute everything and hand back events holding bytes; only the driver writes
-files, so a Ray cluster needs no shared filesystem. Events, in the order they occur:
-
-    ('progress', {run_id: samples}, s)  after every update of the group's training
-                                    (s: seconds since training started) and after
-                                    every evaluation episode (s: None)
-    ('result', result)              a finished run: dict(run_id, files, summary)
-    ('failure', run_id, error, line, repeats)
-                                    a run that failed: error is the traceback, line
-                                    one line for the log (`describe_failure`),
-                                    repeats whether a rerun would fail again
-    ('composition', run_id)         a member trained only so that its group keeps its
-                                    composition (finished earlier; not written again)
+A group runs in a worker process (local or Ray) and hands back `experiment.events`
+holding bytes: progress after every update and evaluation episode, then a result, a
+failure or a composition-only note per member. Before any work the driver checks each
+condition here too (`check_condition`), on the env the runs will train on.
 """
 
 import json
@@ -28,7 +19,8 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Seque
 import hand_suite
 import numpy as np
 
-from experiment import faults as faults_lib
+from experiment import events
+from experiment import faults
 from experiment import layout
 from experiment import provenance
 from experiment.config import SEED_RULE
@@ -38,7 +30,7 @@ from experiment.evaluation import evaluate
 from experiment.evaluation import evaluate_batched
 from experiment.evaluation import rotation
 
-Emit = Callable[[tuple], None]
+Emit = Callable[[events.Event], None]
 
 
 def make_env(domain: str, task: str, task_kwargs: Mapping[str, Any], sensing: str,
@@ -210,11 +202,11 @@ def describe_failure(e: BaseException, spec: RunSpec) -> Tuple[str, bool]:
   numbers (a physics divergence, a non-finite loss, NaN actions or observations,
   any ValueError or ArithmeticError) repeats on the same machine: the line says so
   and names the task keywords that likely caused it. Only errors from outside
-  (OSError, MemoryError, a test fault) may pass on a rerun.
+  (OSError, MemoryError) may pass on a rerun.
   """
   from dm_control.rl import control  # pylint: disable=g-import-not-at-top
   what = _one_line(e)
-  if isinstance(e, (OSError, MemoryError, faults_lib.InjectedFault)):
+  if isinstance(e, (OSError, MemoryError)):
     return f'{what}; this may pass on a rerun', False
   kwargs = dict(spec.task_kwargs)
   if isinstance(e, (control.PhysicsError, FloatingPointError, ArithmeticError)) or (
@@ -227,8 +219,7 @@ def describe_failure(e: BaseException, spec: RunSpec) -> Tuple[str, bool]:
           f'{layout.FAILURES})'), True
 
 
-def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
-              faults: Optional[Mapping[str, str]], emit: Emit) -> None:
+def run_group(specs: Sequence[RunSpec], needed: Sequence[str], emit: Emit) -> None:
   """Trains and evaluates a planned group together, then serialises its needed runs.
 
   The group is one `ppo.train_batched` call, whose members are exactly `specs` (the
@@ -239,26 +230,21 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
     specs: the planned group: runs of one condition and sensing level.
     needed: run ids to evaluate and return; the other members are trained only to
       keep the composition.
-    faults: test-only faults, run_id -> 'raise' | 'exit' (see experiment.faults).
-    emit: receives the events listed in the module docstring.
+    emit: receives the group's `experiment.events`, in their order.
   """
   import torch  # pylint: disable=g-import-not-at-top
   torch.set_num_threads(1)
   from agents import ppo  # pylint: disable=g-import-not-at-top
-  faults = dict(faults or {})
   needed = set(needed)
-  faults_lib.exit_if_faulted(needed, faults)
+  emit = faults.inject(needed, emit)  # the tests' HAND_SUITE_TEST_FAULT; else emit itself
   cfg = ppo.PPOConfig.from_dict(json.loads(specs[0].ppo_config))
 
   def build(members):
     built = []
     for spec in members:
       try:
-        env = make_env(spec.domain, spec.task, dict(spec.task_kwargs), spec.sensing,
-                       spec.env_seed)
-        if faults.get(spec.run_id) == 'raise':
-          env = faults_lib.FaultyEnv(env, spec.run_id)
-        built.append((spec, env))
+        built.append((spec, make_env(spec.domain, spec.task, dict(spec.task_kwargs),
+                                     spec.sensing, spec.env_seed)))
       except Exception:  # pylint: disable=broad-except
         if spec.run_id in needed:
           _emit_failure(emit, spec)
@@ -275,8 +261,8 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
     def on_update(i, diagnostics):
       if i == len(members) - 1:  # one event per update for the whole group
         steps = min(int(diagnostics['steps']), members[0][0].total_steps)
-        emit(('progress', {spec.run_id: steps - last[0] for spec, _ in members},
-              time.time() - start))
+        emit(events.Progress({spec.run_id: steps - last[0] for spec, _ in members},
+                             time.time() - start))
         last[0] = steps
 
     agents = ppo.train_batched([env for _, env in members], cfg, members[0][0].total_steps,
@@ -312,16 +298,14 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
         [(spec, env, agent) for (spec, env), agent, _ in runs], emit)
     for (spec, env), agent, history in runs:
       if spec.run_id not in needed:
-        emit(('composition', spec.run_id))
+        emit(events.Composition(spec.run_id))
         continue
-      if faults.get(spec.run_id) == 'stall':
-        faults_lib.stall()
       try:
-        if isinstance(evaluated[spec.run_id], tuple):
-          emit(('failure', spec.run_id, *evaluated[spec.run_id]))
+        if isinstance(evaluated[spec.run_id], events.Failure):
+          emit(evaluated[spec.run_id])
           continue
-        emit(('result', finish_run(spec, env, agent, history, train_time, group, cfg,
-                                   evaluated[spec.run_id], eval_time)))
+        emit(finish_run(spec, env, agent, history, train_time, group, cfg,
+                        evaluated[spec.run_id], eval_time))
       except Exception:  # pylint: disable=broad-except
         _emit_failure(emit, spec)
 
@@ -334,16 +318,16 @@ def evaluate_group(runs, emit: Emit):
   bit for bit, without the build: about 0.06 s for a later build of the same hand
   model in a process, the compile reused, 0.24 s for the first; see
   `hand_suite.environment`), or a fresh env where that cannot be done (suite
-  domains, test faults). If the batched evaluation raises, each run is
-  evaluated alone on a fresh env, so a failure fails only its own run.
+  domains). If the batched evaluation raises, each run is evaluated alone on a
+  fresh env, so a failure fails only its own run.
 
   Args:
     runs: (spec, training env, agent) of the runs to evaluate.
-    emit: receives a ('progress', {run_id: steps}, None) event after every episode.
+    emit: receives an `events.Progress` (seconds None) after every episode.
 
   Returns:
-    ({run_id: eval rows, or (traceback, line, repeats) of the failure}, eval wall
-    time in s, the same for every run of the group).
+    ({run_id: eval rows, or the run's `events.Failure`}, eval wall time in s, the
+    same for every run of the group).
   """
   start = time.time()
   out, ready = {}, []
@@ -363,7 +347,7 @@ def evaluate_group(runs, emit: Emit):
     ready.append((spec, eval_env, agent, _scale(spec, env), fresh))
 
   def progress(spec):
-    return lambda steps: emit(('progress', {spec.run_id: steps}, None))
+    return lambda steps: emit(events.Progress({spec.run_id: steps}))
 
   if ready:
     scales = {scale for _, _, _, scale, _ in ready}
@@ -390,21 +374,20 @@ def evaluate_group(runs, emit: Emit):
   return out, time.time() - start
 
 
-def _failure(spec: RunSpec) -> Tuple[str, str, bool]:
-  """(traceback, line, repeats) of the exception being handled, for run `spec`."""
-  e = sys.exc_info()[1]
-  line, repeats = describe_failure(e, spec)
-  return traceback.format_exc(), line, repeats
+def _failure(spec: RunSpec) -> events.Failure:
+  """The failure of run `spec` by the exception being handled."""
+  line, repeats = describe_failure(sys.exc_info()[1], spec)
+  return events.Failure(spec.run_id, traceback.format_exc(), line, repeats)
 
 
 def _emit_failure(emit: Emit, spec: RunSpec) -> None:
-  emit(('failure', spec.run_id, *_failure(spec)))
+  emit(_failure(spec))
 
 
 def _reseeded(env, seed: int):
   """`env` re-seeded as a fresh build with `seed` (`HandEnvironment.reseed`), or None."""
   reseed = getattr(env, 'reseed', None)
-  if reseed is None or isinstance(env, faults_lib.FaultyEnv):
+  if reseed is None:
     return None
   try:
     reseed(seed)
@@ -420,12 +403,8 @@ def _scale(spec: RunSpec, env) -> Optional[float]:
 
 def finish_run(spec: RunSpec, env, agent, history, train_time: float,
                group: List[str], cfg, eval_rows: List[Dict[str, float]],
-               eval_time: float) -> Dict[str, Any]:
-  """Serialises a trained and evaluated run's files.
-
-  Returns:
-    dict(run_id, files (name -> bytes or str), summary).
-  """
+               eval_time: float) -> events.Result:
+  """Serialises a trained and evaluated run's files."""
   scale = _scale(spec, env)
   episodes = [{'episode': int(r['episode']), 'steps': int(r['steps']),
                'return': float(r['return']), 'rotation_rad': rotation(r['return'], scale),
@@ -458,11 +437,10 @@ def finish_run(spec: RunSpec, env, agent, history, train_time: float,
            layout.EVAL: layout.csv_text(layout.EVAL_COLUMNS, eval_rows),
            layout.POLICY: policy,
            layout.CONFIG: layout.json_text(config)}
-  return dict(run_id=spec.run_id, files=files, summary=summary)
+  return events.Result(spec.run_id, files, summary)
 
 
-def iter_group(specs: Sequence[RunSpec], needed: Sequence[str],
-               faults: Optional[Mapping[str, str]]) -> Iterator[tuple]:
+def iter_group(specs: Sequence[RunSpec], needed: Sequence[str]) -> Iterator[events.Event]:
   """`run_group` as a generator of its events (for Ray's streaming generators).
 
   The group runs in a thread of this process, so events are yielded while it trains.
@@ -470,21 +448,21 @@ def iter_group(specs: Sequence[RunSpec], needed: Sequence[str],
   Raises:
     RuntimeError: run_group itself failed (the message holds its traceback).
   """
-  events = queue.Queue()
+  pending = queue.Queue()
 
   def target():
     try:
-      run_group(specs, needed, faults, events.put)
+      run_group(specs, needed, pending.put)
     except BaseException:  # pylint: disable=broad-except
-      events.put(('crash', traceback.format_exc()))
+      pending.put(events.Crash(traceback.format_exc()))
     finally:
-      events.put(None)
+      pending.put(None)
 
   threading.Thread(target=target, daemon=True).start()
   while True:
-    event = events.get()
+    event = pending.get()
     if event is None:
       return
-    if event[0] == 'crash':
-      raise RuntimeError(event[1])
+    if isinstance(event, events.Crash):
+      raise RuntimeError(event.traceback)
     yield event

@@ -326,8 +326,8 @@ def test_sweeps_take_the_files_apart(tmp_path):
   cfg = config_lib.make_config(
       tasks='roll_authors', sensing='force', num_runs=1, workers=1,
       task_kwargs='palm_motor=none,dead', results_dir=str(tmp_path / 'out'))
-  _, specs, _, _, steps = driver.preflight(cfg)   # builds and checks each condition
-  assert len(specs) == 2 and set(steps.values()) == {1000}
+  plan = driver.preflight(cfg)   # builds and checks each condition
+  assert len(plan.specs) == 2 and set(plan.episode_steps.values()) == {1000}
   bad = config_lib.make_config(tasks='roll_authors', sensing='touch_null', num_runs=1,
                                workers=1, results_dir=str(tmp_path / 'bad'))
   with pytest.raises(config_lib.SweepError, match='valid levels: none, touch, force'):

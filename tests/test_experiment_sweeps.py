@@ -27,6 +27,7 @@ import pytest
 
 from experiment import config as config_lib
 from experiment import driver
+from experiment import events
 from experiment import faults as faults_lib
 from experiment import launchers
 from experiment import layout
@@ -341,18 +342,18 @@ def test_ray_caps_concurrent_tasks_and_refuses_other_versions(tmp_path):
     assert f'torch: driver 0.0.1, worker {provenance.package_versions()["torch"]}' in str(
         info.value)
     launchers.check_cluster(ray)  # the same versions pass
-    events = []
-    launchers.launch_ray(tasks, 1, None, str(tmp_path), {}, events.append)
+    seen = []
+    launchers.launch_ray(tasks, 1, None, str(tmp_path), seen.append)
   finally:
     ray.shutdown()
   kinds = []  # (kind, run_id) in the order the driver saw them
-  for event in events:
-    if event[0] == 'progress':
-      kinds += [('progress', run_id) for run_id in event[1]]
-    elif event[0] == 'result':
-      kinds.append(('result', event[1]['run_id']))
-    elif event[0] == 'group_end':
-      kinds.append(('group_end', event[1].name))
+  for event in seen:
+    if isinstance(event, events.Progress):
+      kinds += [('progress', run_id) for run_id in event.samples]
+    elif isinstance(event, events.Result):
+      kinds.append(('result', event.run_id))
+    elif isinstance(event, events.GroupEnd):
+      kinds.append(('group_end', event.run_ids[0]))
   end_first = kinds.index(('group_end', 'roll/none/0'))
   assert all(run_id != 'roll/none/1' for _, run_id in kinds[:end_first]), kinds
   assert ('result', 'roll/none/1') in kinds[end_first:]
@@ -513,7 +514,7 @@ def test_write_errors_keep_written_runs_and_stop_new_work(tmp_path, how):
         with open(level_dir, 'w') as f:
           f.write('in the way')
         expected = 'File exists'
-    result = driver.run_sweep(cfg, faults={}, log=log)
+    result = driver.run_sweep(cfg, log=log)
     assert result.finished == ['roll/none/0'], logs
     assert finished(out, 'roll/none/0')
     layout.read_episodes(run_dir(out, 'roll/none/0'))
@@ -529,7 +530,7 @@ def test_one_bar_over_all_samples_with_a_sane_first_eta(tmp_path):
                                eval_episodes=2, group_size=2, workers=1,
                                results_dir=str(tmp_path / 'bar'))
   updates = []
-  result = driver.run_sweep(cfg, faults={}, log=lambda line: None,
+  result = driver.run_sweep(cfg, log=lambda line: None,
                             on_progress=lambda d: updates.append((time.time(), d)))
   end = time.time()
   assert len(result.finished) == 2

@@ -23,6 +23,8 @@ from experiment import audit
 from experiment import config as config_lib
 from experiment import driver
 from experiment import evaluation
+from experiment import events
+from experiment import faults
 from experiment import grid
 from experiment import layout
 from experiment import manifest
@@ -341,9 +343,9 @@ def test_reference_made_by_another_learner_is_refused_untouched(reference_copy):
 
 
 def test_reference_identity_reads_format_1(reference_copy):
-  old = layout.read_manifest(reference_copy)
-  assert old['format'] == 1
-  ident = manifest.existing_identity(reference_copy, old)
+  recorded = manifest.read(reference_copy)
+  assert recorded.manifest['format'] == 1
+  ident = recorded.identity
   assert ident['group_size'] == 5 and ident['conditions'] == {
       'roll': {'task': 'roll', 'task_kwargs': {}}}
   with open(os.path.join(REFERENCE, 'roll', 'force', 'run_9', layout.CONFIG)) as f:
@@ -414,6 +416,38 @@ def test_corrupt_or_foreign_manifest_and_stray_dirs_are_refused(tmp_path):
   (out / layout.MANIFEST).write_text('{"format": 99, "config": {}}')
   with pytest.raises(layout.LayoutError, match='unknown format'):
     manifest.check(cfg)
+
+
+def test_the_progress_bar_counts_each_run_up_to_its_plan():
+  seen = []
+  bar = driver.ProgressBar({'a': 10, 'b': 10}, runs=2, on_progress=seen.append)
+  try:
+    bar.count({'a': 4, 'b': 4}, seconds=1.0)
+    bar.count({'a': 10})  # a run retried alone after its group failed: capped
+    assert (seen[-1]['n'], bar.counted) == (14, {'a': 10, 'b': 4})
+    bar.drop('b')  # failed: its uncounted samples leave the total
+    bar.complete('a')
+    assert (seen[-1]['n'], seen[-1]['total']) == (14, 14)
+  finally:
+    bar.close()
+
+
+def test_the_fault_hook_reads_its_variable_and_touches_only_its_runs(monkeypatch):
+  sink = []
+  monkeypatch.delenv(faults.FAULT_ENV_VAR, raising=False)
+  assert faults.inject({'roll/none/1'}, sink.append) == sink.append
+  monkeypatch.setenv(faults.FAULT_ENV_VAR, 'roll/none/1:raise')
+  assert faults.inject({'roll/none/0'}, sink.append) == sink.append
+  emit = faults.inject({'roll/none/0', 'roll/none/1'}, sink.append)
+  emit(events.Progress({'roll/none/0': 5}))
+  with pytest.raises(faults.InjectedFault, match='roll/none/1'):
+    emit(events.Progress({'roll/none/0': 5, 'roll/none/1': 5}))
+  assert sink == [events.Progress({'roll/none/0': 5})]
+  line, repeats = worker.describe_failure(faults.InjectedFault('x'), None)
+  assert not repeats and line.endswith('this may pass on a rerun')
+  monkeypatch.setenv(faults.FAULT_ENV_VAR, 'roll/none/1:explode')
+  with pytest.raises(config_lib.SweepError, match='raise|exit|stall'):
+    faults.inject({'roll/none/1'}, sink.append)
 
 
 # ---------------------------------------------------------------------------------------
