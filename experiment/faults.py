@@ -2,8 +2,8 @@
 
 The worker's group runner calls `inject` once, on the events it hands back; nothing
 else in the package knows of faults. The environment variable `HAND_SUITE_TEST_FAULT`
-(which worker processes, local or Ray, inherit from the driver) is a comma list of
-`<condition>/<sensing>/<k>:<kind>`, e.g. `roll/none/1:raise,roll/none/2:exit`:
+(which local worker processes and a local Ray's workers inherit from the driver) is a
+comma list of `<condition>/<sensing>/<k>:<kind>`, e.g. `roll/none/1:raise,roll/none/2:exit`:
 
 - `raise`: the group's training raises `InjectedFault` at its first progress report
   (after its first update) while that run is a member, so the worker retries the other

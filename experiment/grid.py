@@ -140,6 +140,6 @@ def points(grid_axes: Axes) -> List[Dict[str, Any]]:
 
 
 def text(grid_axes: Axes) -> str:
-  """The axes in their canonical `--task_kwargs` spelling, e.g. 'ball_mass=1;hinge_stiffness=0,10'."""
+  """The axes in their canonical `--task_kwargs` spelling, e.g. 'a=1;b=0,10'."""
   return ';'.join(f'{key}=' + ','.join(layout.format_value(v) for v in values)
                   for key, values in grid_axes)
