@@ -1,4 +1,4 @@
-"""Analysis of hand_suite experiments: tables, figures, a report, videos.
+"""Analysis of hand_suite experiments: tables, figures, a report.
 
 Runs are read only through `experiment.layout`. One concern per module:
 
@@ -15,8 +15,7 @@ Runs are read only through `experiment.layout`. One concern per module:
 - `results.report`: REPORT.md.
 - `results.analyze`: ``python -m results.analyze --results_dir=DIR`` regenerates
   all of the above from the raw run files.
-- `results.video`: ``python -m results.video --run_dir=RUN`` renders a trained
-  policy with contact forces and plots its fingertip force traces.
 
-Submodules are imported on demand so that ``import results`` stays cheap.
+Videos of trained runs are the `rendering` package's. Submodules are imported on demand
+so that ``import results`` stays cheap.
 """

@@ -1,7 +1,7 @@
 """Every documented example runs as written, with tiny settings.
 
 The documents are README.md and docs/*.md. The command examples are every
-`python run_experiment.py ...`, `python -m results.*` and
+`python run_experiment.py ...`, `python -m results.*`, `python -m rendering.*` and
 `python -m hand_suite ...` line of their bash blocks (and of the README's inline code)
 and of run_experiment.py's help; a docs page's inline code names commands, it is not an
 example. They run in order in one scratch directory (so a later example finds what an
@@ -37,8 +37,9 @@ with open(os.path.join(REPO, 'run_experiment.py'), encoding='utf-8') as _f:
 TINY = ('--num_runs=1', '--total_steps=2000', '--eval_episodes=1', '--group_size=1')
 _BLOCK = re.compile(r'```(\w+)\n(.*?)```', re.S)
 _CODE = re.compile(r'```(?P<lang>\w*)\n(?P<body>.*?)```|`(?P<inline>[^`\n]+)`', re.S)
-_RUNNABLE = ('python run_experiment.py', 'python -m results.', 'python -m hand_suite')
-_AFTER_SWEEPS = ('results.analyze', 'results.ablate', 'results.video', 'results.study')
+_RUNNABLE = ('python run_experiment.py', 'python -m results.', 'python -m rendering.',
+             'python -m hand_suite')
+_AFTER_SWEEPS = ('results.analyze', 'results.ablate', 'rendering.video', 'results.study')
 
 
 def _read(path):

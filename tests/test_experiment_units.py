@@ -395,7 +395,8 @@ def test_environment_differences_name_each_package():
 
 ALLOWED_IMPORTS = {'hand_suite': set(), 'agents': set(),
                    'experiment': {'hand_suite', 'agents'},
-                   'results': {'hand_suite', 'agents', 'experiment'}}
+                   'results': {'hand_suite', 'agents', 'experiment'},
+                   'rendering': {'hand_suite', 'agents', 'experiment'}}
 
 
 def test_imports_between_our_packages_run_one_way():

@@ -1,4 +1,4 @@
-"""Tests of `python -m results.video` on a policy trained for one batch."""
+"""Tests of `python -m rendering.video` on a policy trained for one batch."""
 
 import csv
 import os
@@ -10,7 +10,8 @@ import pytest
 import hand_suite
 from agents import ppo
 from experiment import layout
-from results import video
+from rendering import frames
+from rendering import video
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -18,7 +19,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def _run_video(*args):
   env = dict(os.environ, PYTHONPATH=REPO)
   env.setdefault('MUJOCO_GL', 'egl')
-  return subprocess.run([sys.executable, '-m', 'results.video', *args],
+  return subprocess.run([sys.executable, '-m', 'rendering.video', *args],
                         capture_output=True, text=True, cwd=REPO, env=env,
                         timeout=300, check=False)
 
@@ -55,9 +56,9 @@ def test_mp4_has_expected_frames_and_traces(run_dir, tmp_path):
                       '--fps=50', '--episodes=2', '--width=160',
                       '--height=128', '--fast')
   assert result.returncode == 0, result.stderr
-  frames = iio.imread(out)
-  assert frames.shape == (6, 128, 160, 3)
-  assert frames.std() > 1.0  # rendered content, not a blank buffer
+  clip = iio.imread(out)
+  assert clip.shape == (6, 128, 160, 3)
+  assert clip.std() > 1.0  # rendered content, not a blank buffer
   for e in range(2):
     assert os.path.getsize(str(tmp_path / f'clip_forces_ep{e}.png')) > 10_000
     with open(tmp_path / f'clip_traces_ep{e}.csv') as f:
@@ -74,11 +75,11 @@ def test_mp4_has_expected_frames_and_traces(run_dir, tmp_path):
 def test_gif_writer_frame_count(tmp_path):
   import imageio.v3 as iio  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
-  writer = video._VideoWriter(str(tmp_path / 'x.mp4'), 25.0, 'gif')
+  writer = frames.VideoWriter(str(tmp_path / 'x.mp4'), 25.0, 'gif')
   for i in range(5):
     frame = np.zeros((32, 48, 3), np.uint8)
     frame[:, : 8 * (i + 1)] = 200
-    writer.append(video.label_frame(frame, ['roll | sensing: force']))
+    writer.append(frames.label_frame(frame, ['roll | sensing: force']))
   path = writer.close()
   assert path == str(tmp_path / 'x.gif')
   assert iio.imread(path, index=None).shape[:3] == (5, 32, 48)

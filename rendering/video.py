@@ -2,7 +2,7 @@
 
 Usage::
 
-  python -m results.video --run_dir=RUN [--out=FILE.mp4] [--episodes=1]
+  python -m rendering.video --run_dir=RUN [--out=FILE.mp4] [--episodes=1]
       [--steps=N] [--fps=25] [--width=640] [--height=480] [--format=auto]
       [--fast]
 
@@ -26,6 +26,9 @@ Outputs (``STEM`` is ``--out`` without its extension; default
                       components against time, and the ball angle below
   STEM_traces.csv     the same readings at every control step
 
+(the video file through `rendering.frames`, the plot and CSV through
+`rendering.traces`).
+
 With ``--episodes=E > 1`` the episodes follow each other in one video and the
 plot and CSV get an ``_ep<e>`` suffix per episode. One frame is rendered every
 ``round(1 / (fps x control_timestep))`` control steps (at least 1), so a video
@@ -37,29 +40,22 @@ shows a progress bar of the frames on stderr. A bad flag (``--fps=nan``, an
 ``--out`` under a file) is refused in one line before anything is rendered.
 """
 
-import csv
-import io
 import math
 import os
-import shutil
 import sys
-import tempfile
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Callable, Dict, Optional, Sequence
 
 os.environ.setdefault('MUJOCO_GL', 'egl')  # before mujoco / dm_control load
 
-import numpy as np  # pylint: disable=g-import-not-at-top,wrong-import-position
+# pylint: disable=g-import-not-at-top,wrong-import-position
+import numpy as np
 
-HAND_DOMAIN = 'hand'
-FORMATS = ('auto', 'mp4', 'gif')
-FINGER_NAMES = ('finger_0 (index)', 'finger_1 (middle)', 'finger_2 (thumb)')
+from experiment import layout
+from rendering import frames
+from rendering import traces as traces_lib
+# pylint: enable=g-import-not-at-top,wrong-import-position
+
 DEFAULT_FORCE_SCALE = 0.02  # m of arrow per N (MuJoCo's default is 0.005)
-DPI = 200
-
-
-def _layout():
-  from experiment import layout  # pylint: disable=g-import-not-at-top
-  return layout
 
 
 def read_config(run_dir: str) -> dict:
@@ -76,7 +72,7 @@ def read_config(run_dir: str) -> dict:
     ValueError: If the directory, config.json or policy.pt is missing or the
       config is corrupt (the message names the path).
   """
-  layout = _layout()
+  import hand_suite  # pylint: disable=g-import-not-at-top
   if not os.path.isdir(run_dir):
     raise ValueError(f'run_dir {run_dir!r} is not a directory')
   for name in (layout.CONFIG, layout.POLICY):
@@ -89,7 +85,7 @@ def read_config(run_dir: str) -> dict:
   config.setdefault('sensing', parts[-2] if len(parts) >= 2 else 'none')
   if 'task' not in config:
     raise ValueError(f'{os.path.join(run_dir, layout.CONFIG)} has no "task" entry')
-  config.setdefault('domain', HAND_DOMAIN)
+  config.setdefault('domain', hand_suite.DOMAIN)
   config.setdefault('task_kwargs', {})
   return config
 
@@ -135,7 +131,7 @@ def load_agent(run_dir: str, env):
     ValueError: The file is corrupt, empty, not an agent, or does not fit ``env``.
   """
   from agents import ppo  # pylint: disable=g-import-not-at-top
-  path = os.path.join(run_dir, _layout().POLICY)
+  path = os.path.join(run_dir, layout.POLICY)
   try:
     return ppo.load(path, env=env)
   except ValueError as e:
@@ -150,109 +146,6 @@ def _scene_option():
   option.flags[enums.mjtVisFlag.mjVIS_CONTACTPOINT] = True
   option.flags[enums.mjtVisFlag.mjVIS_CONTACTFORCE] = True
   return option
-
-
-def _font(size: int):
-  from PIL import ImageFont  # pylint: disable=g-import-not-at-top
-  try:
-    return ImageFont.load_default(size=size)
-  except TypeError:  # Pillow < 10.1: bitmap font, fixed size
-    return ImageFont.load_default()
-
-
-def label_frame(frame: np.ndarray, lines: Sequence[str]) -> np.ndarray:
-  """Draws text lines on a dark band at the top-left of an RGB frame.
-
-  Args:
-    frame: uint8 array of shape (height, width, 3).
-    lines: The text lines.
-
-  Returns:
-    A new uint8 array of the same shape.
-  """
-  from PIL import Image, ImageDraw  # pylint: disable=g-import-not-at-top
-  image = Image.fromarray(np.ascontiguousarray(frame))
-  draw = ImageDraw.Draw(image, 'RGBA')
-  size = max(10, frame.shape[0] // 28)
-  font = _font(size)
-  pad, step = size // 2, int(size * 1.25)
-  width = max(draw.textlength(line, font=font) for line in lines)
-  draw.rectangle([0, 0, width + 2 * pad, len(lines) * step + 2 * pad],
-                 fill=(0, 0, 0, 150))
-  for i, line in enumerate(lines):
-    draw.text((pad, pad + i * step), line, fill=(255, 255, 255), font=font)
-  return np.asarray(image)
-
-
-class _VideoWriter:
-  """Streams frames to an MP4 in a scratch directory, or collects them for a GIF.
-
-  `close` moves the finished file into place with the one atomic writer, so a
-  half-written video never appears under its final name.
-  """
-
-  def __init__(self, out: str, fps: float, fmt: str):
-    stem, _ = os.path.splitext(out)
-    self.fps = fps
-    self.frames = 0
-    self.message = None
-    self._writer = None
-    self._scratch = None
-    self._gif_frames: List[np.ndarray] = []
-    if fmt in ('auto', 'mp4'):
-      try:
-        import imageio  # pylint: disable=g-import-not-at-top
-        import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
-        imageio_ffmpeg.get_ffmpeg_exe()
-        self.path = stem + '.mp4'
-        self._scratch = tempfile.mkdtemp(prefix='hand_suite_video_')
-        self._tmp = os.path.join(self._scratch, 'video.mp4')
-        self._writer = imageio.get_writer(
-            self._tmp, format='FFMPEG', fps=fps, codec='libx264',
-            quality=8, macro_block_size=2, ffmpeg_log_level='error')
-      except (ImportError, RuntimeError, OSError) as e:
-        self._cleanup()
-        if fmt == 'mp4':
-          raise ValueError(f'no MP4 encoder available ({e}); use --format=gif '
-                           'or install imageio-ffmpeg') from e
-        self.message = (f'no MP4 encoder available ({e}); writing a GIF '
-                        'instead')
-        print(self.message, file=sys.stderr)
-    if self._writer is None:
-      self.path = stem + '.gif'
-
-  def append(self, frame: np.ndarray) -> None:
-    if self._writer is not None:
-      self._writer.append_data(frame)
-    else:
-      self._gif_frames.append(frame)
-    self.frames += 1
-
-  def close(self) -> str:
-    """Finishes the file (atomically) and returns its path."""
-    if self._writer is not None:
-      self._writer.close()
-      with open(self._tmp, 'rb') as f:
-        data = f.read()
-      self._cleanup()
-    else:
-      import imageio.v3 as iio  # pylint: disable=g-import-not-at-top
-      data = iio.imwrite('<bytes>', np.stack(self._gif_frames), extension='.gif',
-                         duration=1000.0 / self.fps, loop=0)
-    _layout().atomic_write(self.path, data)
-    return self.path
-
-  def abort(self) -> None:
-    try:
-      if self._writer is not None:
-        self._writer.close()
-    finally:
-      self._cleanup()
-
-  def _cleanup(self) -> None:
-    if self._scratch is not None:
-      shutil.rmtree(self._scratch, ignore_errors=True)  # our own scratch copy
-      self._scratch = None
 
 
 def rollout(env, agent, steps: Optional[int] = None,
@@ -328,79 +221,11 @@ def rollout(env, agent, steps: Optional[int] = None,
       status = (f't = {(i + 1) * dt:5.2f} s   rotation so far: '
                 f'{total * dt:+.2f} rad' if has_hand else
                 f't = {(i + 1) * dt:5.2f} s   return so far: {total:.1f}')
-      on_frame(label_frame(frame, list(label) + [status]))
+      on_frame(frames.label_frame(frame, list(label) + [status]))
     i += 1
   result = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()
             if len(v) or k in ('time', 'reward', 'rotation_rad')}
   return result
-
-
-def plot_traces(traces: Dict[str, np.ndarray], path: str, title: str) -> str:
-  """Plots the fingertip touch and 3D force traces and the ball angle.
-
-  Args:
-    traces: The output of `rollout` for the hand domain.
-    path: PNG file to write (atomically); a PDF beside it is not written.
-    title: Figure title.
-
-  Returns:
-    ``path``.
-
-  Raises:
-    ValueError: If the traces have no force readings (not the hand domain).
-  """
-  if 'force' not in traces:
-    raise ValueError('no fingertip readings: force traces need the hand domain')
-  import matplotlib  # pylint: disable=g-import-not-at-top
-  if 'matplotlib.pyplot' not in sys.modules:
-    matplotlib.use('Agg')
-  from matplotlib.figure import Figure  # pylint: disable=g-import-not-at-top
-  t = traces['time']
-  fig = Figure(figsize=(9, 9))
-  axes = fig.subplots(4, 1, sharex=True)
-  for k, ax in enumerate(axes[:3]):
-    ax.plot(t, traces['touch'][:, k], color='black', lw=1.8,
-            label='touch (normal, 1D)')
-    for c, (name, color) in enumerate(zip('xyz', ('tab:red', 'tab:green',
-                                                  'tab:blue'))):
-      ax.plot(t, traces['force'][:, k, c], color=color, lw=1,
-              label=f'force {name} (3D, pad frame)')
-    ax.set_ylabel(f'{FINGER_NAMES[k]}\nforce (N)', fontsize=8)
-    ax.grid(alpha=0.3)
-  axes[0].legend(fontsize=7, ncol=4, loc='upper right')
-  axes[3].plot(t, traces['ball_angle'], color='tab:purple', lw=1.4,
-               label='ball angle about +Y')
-  axes[3].plot(t, traces['rotation_rad'], color='tab:gray', lw=1, ls='--',
-               label='rotation so far (Σ reward × dt)')
-  axes[3].set_ylabel('ball (rad)', fontsize=8)
-  axes[3].set_xlabel('time (s)')
-  axes[3].legend(fontsize=7, loc='best')
-  axes[3].grid(alpha=0.3)
-  fig.suptitle(title, fontsize=10)
-  buf = io.BytesIO()
-  fig.savefig(buf, format='png', dpi=DPI, bbox_inches='tight')
-  _layout().atomic_write(path, buf.getvalue())
-  return path
-
-
-def _traces_csv(traces: Dict[str, np.ndarray]) -> bytes:
-  columns = ['time_s', 'reward', 'rotation_rad']
-  has_hand = 'force' in traces
-  if has_hand:
-    columns.append('ball_angle_rad')
-    columns += [f'touch_{k}' for k in range(3)]
-    columns += [f'force_{k}_{c}' for k in range(3) for c in 'xyz']
-  buf = io.StringIO()
-  writer = csv.writer(buf, lineterminator='\n')
-  writer.writerow(columns)
-  for i in range(traces['time'].size):
-    row = [traces['time'][i], traces['reward'][i], traces['rotation_rad'][i]]
-    if has_hand:
-      row.append(traces['ball_angle'][i])
-      row += list(traces['touch'][i])
-      row += list(traces['force'][i].reshape(-1))
-    writer.writerow([repr(float(v)) for v in row])
-  return buf.getvalue().encode()
 
 
 def render_run(run_dir: str, out: Optional[str] = None, episodes: int = 1,
@@ -437,9 +262,9 @@ def render_run(run_dir: str, out: Optional[str] = None, episodes: int = 1,
     ValueError: For a bad run directory or argument (the message names the
       valid choices), or an agent that does not fit the environment.
   """
-  if fmt not in FORMATS:
+  if fmt not in frames.FORMATS:
     raise ValueError(f'unknown format {fmt!r}; valid formats: '
-                     f'{", ".join(FORMATS)}')
+                     f'{", ".join(frames.FORMATS)}')
   if episodes < 1:
     raise ValueError(f'episodes must be >= 1, got {episodes}')
   if steps is not None and steps < 1:
@@ -461,10 +286,11 @@ def render_run(run_dir: str, out: Optional[str] = None, episodes: int = 1,
   stride = max(1, int(round(1.0 / (fps * dt))))
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   stem = os.path.splitext(out)[0]
+  import hand_suite  # pylint: disable=g-import-not-at-top
   task_name = config.get('condition') or (
-      config['task'] if config['domain'] == HAND_DOMAIN else
+      config['task'] if config['domain'] == hand_suite.DOMAIN else
       f'{config["domain"]}/{config["task"]}')
-  writer = _VideoWriter(out, 1.0 / (stride * dt), fmt)
+  writer = frames.VideoWriter(out, 1.0 / (stride * dt), fmt)
   pngs, csvs, rotations = [], [], []
   from experiment import worker  # pylint: disable=g-import-not-at-top
   episode_steps = min(steps, worker.episode_steps(env)) if steps else worker.episode_steps(env)
@@ -483,10 +309,10 @@ def render_run(run_dir: str, out: Optional[str] = None, episodes: int = 1,
       rotations.append(float(traces['rotation_rad'][-1]))
       suffix = f'_ep{e}' if episodes > 1 else ''
       csv_path = f'{stem}_traces{suffix}.csv'
-      _layout().atomic_write(csv_path, _traces_csv(traces))
+      layout.atomic_write(csv_path, traces_lib.traces_csv(traces))
       csvs.append(csv_path)
       if 'force' in traces:
-        pngs.append(plot_traces(
+        pngs.append(traces_lib.plot_traces(
             traces, f'{stem}_forces{suffix}.png',
             f'{task_name}, sensing {config["sensing"]}, '
             f'{os.path.basename(os.path.normpath(run_dir))}, episode {e + 1}: '
@@ -534,7 +360,7 @@ def _define_flags():
   flags.DEFINE_float('fps', 25.0, 'Target frame rate (real time).')
   flags.DEFINE_integer('width', 640, 'Frame width (pixels).')
   flags.DEFINE_integer('height', 480, 'Frame height (pixels).')
-  flags.DEFINE_enum('format', 'auto', list(FORMATS),
+  flags.DEFINE_enum('format', 'auto', list(frames.FORMATS),
                     'auto: MP4, or GIF if no encoder; or force one.')
   flags.DEFINE_integer('seed', None, 'Env seed (default: the run\'s eval seed).')
   flags.DEFINE_float('force_scale', DEFAULT_FORCE_SCALE,
