@@ -51,9 +51,11 @@ calls a corruptor.
 import numpy as np
 
 SENSING_LEVELS = ('none', 'touch', 'force')
-CHANNELS = ('touch', 'force')
+CHANNELS = ('touch', 'force')          # the real tactile levels
 CONTROLS = ('null', 'shift', 'zeros')  # what a null control shows (module docstring)
-NULL_LEVELS = tuple(f'{c}_{k}' for k in CONTROLS for c in CHANNELS)
+# The null levels of each control, one per channel: 'null': ('touch_null', 'force_null').
+NULL_LEVELS_OF = {k: tuple(f'{c}_{k}' for c in CHANNELS) for k in CONTROLS}
+NULL_LEVELS = tuple(lv for k in CONTROLS for lv in NULL_LEVELS_OF[k])
 ALL_SENSING_LEVELS = SENSING_LEVELS + NULL_LEVELS
 _RECORDING_CONTROLS = ('null', 'shift')  # controls that show the previous episode
 

@@ -55,6 +55,7 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from experiment import layout
+import hand_suite
 from results import measures as measures_lib
 
 ABLATION = 'ablation.csv'
@@ -184,16 +185,15 @@ def ablate_group(run_dirs: Sequence[str], episodes: int,
   torch.set_num_threads(1)
   from agents import ppo  # pylint: disable=g-import-not-at-top
   from experiment import worker  # pylint: disable=g-import-not-at-top
-  from hand_suite import sensing  # pylint: disable=g-import-not-at-top
   configs = [layout.read_config(d) for d in run_dirs]
   level = configs[0]['sensing']
-  channel = sensing.channel(level)
+  channel = hand_suite.sensing.channel(level)
   agents = [ppo.load(os.path.join(d, layout.POLICY)) for d in run_dirs]
 
   # One env per run at the real channel of its level, its condition's keywords and
   # its evaluation seed; re-seeded before each condition (the episodes of a fresh
   # build with that seed, `HandEnvironment.reseed`).
-  envs = [worker.make_env(cfg.get('domain', 'hand'), cfg['task'],
+  envs = [worker.make_env(cfg.get('domain', hand_suite.DOMAIN), cfg['task'],
                           cfg.get('task_kwargs') or {}, channel, cfg['seeds']['eval'])
           for cfg in configs]
   keys = tactile_keys(envs[0].observation_spec(), channel)
@@ -354,9 +354,10 @@ def own_condition(level: str) -> Optional[str]:
   'real' for a real level, 'zeros' for a `*_zeros` level; None for `*_null` and
   `*_shift`, whose sources here (the real episodes) are not their level's.
   """
-  if '_' not in level:
+  kind = measures_lib.null_kind(level)
+  if kind is None:
     return 'real'
-  return 'zeros' if level.endswith('_zeros') else None
+  return 'zeros' if kind == 'zeros' else None
 
 
 def _reproduces_eval(run_dir: str, returns: Dict[str, np.ndarray]) -> Optional[bool]:
@@ -447,13 +448,12 @@ def ablate(results_dir: str, episodes: int = DEFAULT_EPISODES, overwrite: bool =
       retrain).
     layout.LayoutError: the directory or a run file is missing or corrupt.
   """
-  from hand_suite import sensing  # pylint: disable=g-import-not-at-top
   if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
     raise AblationError(f'--episodes must be an integer >= 1, got {episodes!r}')
   say = emit or (lambda _: None)
   found = layout.discover(results_dir)
   tactile = {c: {lv: levels[lv] for lv in measures_lib.level_order(list(levels))
-                 if lv in sensing.ALL_SENSING_LEVELS and sensing.channel(lv)}
+                 if lv in hand_suite.ALL_SENSING_LEVELS and hand_suite.sensing.channel(lv)}
              for c, levels in found.items()}
   tactile = {c: lv for c, lv in tactile.items() if lv}
   all_runs = [d for levels in tactile.values() for runs in levels.values() for d in runs]

@@ -28,8 +28,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from experiment import layout
+import hand_suite
 
-HAND_DOMAIN = 'hand'
 LAST_K = 10  # episodes averaged by the primary measure
 
 MEASURES = (
@@ -39,24 +39,18 @@ MEASURES = (
 )
 PRIMARY = MEASURES[0][0]
 
-# Display order and labels of the sensing levels; others sort after, by name.
-KNOWN_LEVELS = ('none', 'touch', 'force', 'touch_null', 'force_null', 'touch_shift',
-                'force_shift', 'touch_zeros', 'force_zeros')
-LEVEL_LABELS = {
-    'none': 'none (no touch)',
-    'touch': 'touch (1D normal force)',
-    'force': 'force (3D force vector)',
-    'touch_null': 'touch_null (touch values, no information)',
-    'force_null': 'force_null (force values, no information)',
-    'touch_shift': 'touch_shift (touch sequence shifted, no information)',
-    'force_shift': 'force_shift (force sequence shifted, no information)',
-    'touch_zeros': 'touch_zeros (touch dimensions, all 0)',
-    'force_zeros': 'force_zeros (force dimensions, all 0)',
-}
+# Display order of the sensing levels (hand_suite's: none, touch, force, then the null
+# controls); others sort after, by name.
+KNOWN_LEVELS = hand_suite.ALL_SENSING_LEVELS
+# Null controls are named <real level>_<kind>, a kind of `hand_suite.sensing.CONTROLS`:
+# each has exactly its real level's spec and shows readings without information about
+# the current state.
+NULL_KINDS = hand_suite.sensing.CONTROLS
+# What a real level shows, and what a null control shows of its real level (labels).
+_REAL_SHOWS = {'none': 'no touch', 'touch': '1D normal force', 'force': '3D force vector'}
+_NULL_SHOWS = {'null': 'values, no information', 'shift': 'sequence shifted, no information',
+               'zeros': 'dimensions, all 0'}
 BASELINE = 'none'
-# Null controls are named <real level>_<kind>: each has exactly its real level's
-# spec and shows readings without information about the current state.
-NULL_KINDS = ('null', 'shift', 'zeros')
 
 # A run "learns" when its measure, as a mean rotation rate over the trial, exceeds
 # this: one turn in 12.6 s. Fixed in the study's design before the reports used it, and
@@ -115,7 +109,18 @@ def level_order(levels: Sequence[str]) -> List[str]:
 
 
 def level_label(level: str) -> str:
-  return LEVEL_LABELS.get(level, level)
+  """The level and what it shows, e.g. 'touch_null (touch values, no information)'."""
+  real, kind = real_level_of(level), null_kind(level)
+  shows = _REAL_SHOWS.get(level) if real is None else (
+      f'{real} {_NULL_SHOWS[kind]}' if kind in _NULL_SHOWS else None)
+  return f'{level} ({shows})' if shows else level
+
+
+def null_kind(level: str) -> Optional[str]:
+  """What a null control shows (its kind, of `NULL_KINDS`), from its name; None for a
+  real level."""
+  prefix, sep, kind = level.rpartition('_')
+  return kind if sep and prefix and kind in NULL_KINDS else None
 
 
 def real_level_of(level: str) -> Optional[str]:
@@ -124,8 +129,7 @@ def real_level_of(level: str) -> Optional[str]:
   ``touch_null``, ``touch_shift`` and ``touch_zeros`` imitate ``touch``: the
   prefix before the last ``_<kind>`` for a kind in `NULL_KINDS`.
   """
-  prefix, sep, kind = level.rpartition('_')
-  return prefix if sep and prefix and kind in NULL_KINDS else None
+  return level.rpartition('_')[0] if null_kind(level) else None
 
 
 def is_null(level: str) -> bool:
@@ -180,8 +184,7 @@ def load_run(run_dir: str, level: str) -> Run:
 
 
 def _hand_defaults() -> Tuple[float, float]:
-  from hand_suite import tasks  # pylint: disable=g-import-not-at-top
-  return float(tasks.CONTROL_TIMESTEP), float(tasks.TIME_LIMIT)
+  return float(hand_suite.tasks.CONTROL_TIMESTEP), float(hand_suite.tasks.TIME_LIMIT)
 
 
 def timing_of(config: dict) -> Timing:
@@ -193,7 +196,7 @@ def timing_of(config: dict) -> Timing:
   Returns:
     The `Timing` (dt None outside the hand domain).
   """
-  if config.get('domain', HAND_DOMAIN) != HAND_DOMAIN:
+  if config.get('domain', hand_suite.DOMAIN) != hand_suite.DOMAIN:
     return Timing(None, None, 'not the hand domain: no conversion to radians')
   kwargs = config.get('task_kwargs') or {}
   found, sources = {}, []
@@ -230,7 +233,7 @@ def load_condition(name: str, level_dirs: Dict[str, List[str]]) -> Condition:
           for lv in level_order(list(level_dirs))}
   all_runs = [r for rs in runs.values() for r in rs]
   first = all_runs[0].config
-  identity = lambda c: (c.get('domain', HAND_DOMAIN), c.get('task'),
+  identity = lambda c: (c.get('domain', hand_suite.DOMAIN), c.get('task'),
                         c.get('task_kwargs') or {})
   for r in all_runs:
     if identity(r.config) != identity(first):

@@ -21,6 +21,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+import hand_suite
 from results import ablate
 from results import measures as measures_lib
 from results import tables
@@ -29,25 +30,27 @@ from results.comparisons import (ALPHA, MEASURE, Comparison, Loaded, Sweep, call
                                  main_condition, signed)
 
 SCALE = 100.0  # N: tactile_scale of Q3's scaling arms (trained pads: median 206-237 N, p99 613-634 N; docs/model.md)
-_REAL = ('touch', 'force')
+_REAL = hand_suite.sensing.CHANNELS  # the real tactile levels: touch, force
+_LEVELS = hand_suite.SENSING_LEVELS  # none, touch, force
+_NULLS = hand_suite.sensing.NULL_LEVELS_OF  # {'null': ('touch_null', 'force_null'), ...}
 
 SWEEPS = (
     Sweep('roll_authors_factorial', 'Q1: `roll_authors`, the none level (v0 physics) with '
           'palm_motor live / none / dead × ball_z_damping_ratio 1 / 2.5', ('none',), 21,
           100_000, n_conditions=6),
     Sweep('roll_authors_5e5', 'Q1: `roll_authors` at the authors\' script budget',
-          ('none', 'touch', 'force'), 21, 500_000),
+          _LEVELS, 21, 500_000),
     Sweep('roll_hidden_ball', 'Q2: `roll` with the ball hidden (`ball_observables=none`)',
-          ('none', 'touch', 'force', 'touch_null', 'force_null'), 50, 100_000),
+          _LEVELS + _NULLS['null'], 50, 100_000),
     Sweep('roll_damped_hidden_ball_5e5', 'Q2: `roll_damped` with the ball hidden, at 5e5',
-          ('none', 'touch', 'force'), 21, 500_000),
+          _LEVELS, 21, 500_000),
     Sweep('roll_nulls', 'Q3: `roll` with the shift and zeros nulls',
-          ('touch_shift', 'force_shift', 'touch_zeros', 'force_zeros'), 50, 100_000),
+          _NULLS['shift'] + _NULLS['zeros'], 50, 100_000),
     Sweep('roll_scaled', f'Q3: `roll` with `tactile_scale={SCALE:g}`', _REAL, 50, 100_000),
     Sweep('roll_retrained', 'Q3: `roll` touch and force retrained with their policies, '
           'for test-time ablation', _REAL, 50, 100_000),
     Sweep('roll_damped_5e5', 'Q4: `roll_damped` at the authors\' script budget',
-          ('none', 'touch', 'force'), 30, 500_000),
+          _LEVELS, 30, 500_000),
 )
 
 FACTORS = (('palm_motor', ('live', 'none', 'dead')), ('ball_z_damping_ratio', ('1', '2.5')))

@@ -29,6 +29,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from experiment import layout
+import hand_suite
 from results import analyze
 from results import comparisons
 from results.comparisons import (ALPHA, MEASURE, Comparison, Loaded, Sweep, call_of,
@@ -41,25 +42,26 @@ from results import tables
 from results import trimming
 
 NEAR = 0.10  # "close to significant": raw p below this
+_LEVELS = hand_suite.SENSING_LEVELS  # none, touch, force
+_NULLS = hand_suite.sensing.NULL_LEVELS_OF  # {'null': ('touch_null', 'force_null'), ...}
 
 
 # The study's design (docs/results.md): sweeps 1-6 and the authors'
 # configuration; the second round's sweeps are `questions.SWEEPS`.
 DESIGN = (
     Sweep('roll', '`roll`, Task 1 as the paper\'s text defines it (free hinge)',
-          ('none', 'touch', 'force', 'touch_null', 'force_null'), 50, 100_000),
+          _LEVELS + _NULLS['null'], 50, 100_000),
     Sweep('roll_damped', '`roll_damped`, Task 1 with the authors\' hinge springdamper '
-          '(0.9 s, ratio 1)', ('none', 'touch', 'force'), 50, 100_000),
+          '(0.9 s, ratio 1)', _LEVELS, 50, 100_000),
     Sweep('roll_damped_stiffness', 'continuum: `roll_damped` with the springdamper off and '
           'hinge stiffness 0, 1, 10, 100, 1000 N·m/rad', ('none', 'force'), 10, 100_000,
           n_conditions=5),
     Sweep('roll_spring', '`roll_spring`, Task 2 as the paper\'s text defines it '
-          '(30000 N·m/rad)', ('none', 'touch', 'force'), 5, 1_000_000),
+          '(30000 N·m/rad)', _LEVELS, 5, 1_000_000),
     Sweep('roll_damped_modern', '`roll_damped` under the `modern` learner preset',
           ('none', 'force'), 20, 100_000, 'modern'),
     Sweep('roll_authors', '`roll_authors`, the authors\' published configuration: each '
-          'level its own model file, no level observing touch',
-          ('none', 'touch', 'force'), 50, 100_000),
+          'level its own model file, no level observing touch', _LEVELS, 50, 100_000),
 )
 FIRST_ROUND = tuple(sweep.directory for sweep in DESIGN)
 DESIGN += questions.SWEEPS
@@ -340,7 +342,7 @@ def _nulls_section(loaded: Dict[str, Loaded]) -> List[str]:
   mains = {d: main_condition(l) for d, l in loaded.items() if d in FIRST_ROUND}
   nulls_of = {d: [lv for lv in cond.values.get(MEASURE, {}) if measures_lib.is_null(lv)]
               for d, cond in mains.items() if cond is not None}
-  kinds = sorted({lv.rpartition('_')[2] for lvs in nulls_of.values() for lv in lvs})
+  kinds = sorted({measures_lib.null_kind(lv) for lvs in nulls_of.values() for lv in lvs})
   lines = ['## Information or input dimension: the null controls', '',
            'A null level (`<level>_<kind>`) has exactly the spec of its real level and '
            'no information about the current state, so it carries the extra input '

@@ -44,6 +44,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from scipy import stats as scipy_stats
 
+import hand_suite
+
 ALPHA = 0.05
 
 
@@ -61,13 +63,13 @@ TASK1 = Rule('Task 1', 'handtest-rot_task1_Figs.py:29,115,138-148,175-185', 55,
 TASK2 = Rule('Task 2', 'handtest-rot_task2_Figs.py:30,117,165-174,221-231', 75,
              {'none': (0, 5), 'touch': (0, 5), 'force': (5, 4)})
 RULES = {'roll': TASK1, 'roll_damped': TASK1, 'roll_authors': TASK1, 'roll_spring': TASK2}
-LEVELS = ('none', 'touch', 'force')
+LEVELS = hand_suite.SENSING_LEVELS  # none, touch, force: the authors' three levels
 MEASURE = 'last_episode'  # what the authors sort and test
 
 
 def rule_for(domain: str, task: str) -> Optional[Rule]:
   """The authors' rule for a hand task, or None (no rule: not one of their tasks)."""
-  return RULES.get(task) if domain == 'hand' else None
+  return RULES.get(task) if domain == hand_suite.DOMAIN else None
 
 
 def scaled_counts(rule: Rule, level: str, n: int) -> Tuple[int, int]:
