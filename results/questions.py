@@ -23,6 +23,7 @@ import numpy as np
 
 import hand_suite
 from results import ablate
+from results import claims
 from results import measures as measures_lib
 from results import tables
 from results.comparisons import (ALPHA, MEASURE, Comparison, Loaded, Sweep, call_of,
@@ -354,8 +355,8 @@ def learn_call(c: Comparison) -> str:
   return call_of(c.p_fisher_holm, c.learned_a / c.n_a - c.learned_b / c.n_b)
 
 
-def q4_section(loaded: Dict[str, Loaded], claim_verdicts) -> List[str]:
-  """Q4; `claim_verdicts(cond, tests)` gives [(claim key, verdict text)] on a condition."""
+def q4_section(loaded: Dict[str, Loaded]) -> List[str]:
+  """Q4, with the verdicts of C1, C2 and C4 (`claims.claim_verdicts`) at 5e5 and 1e5."""
   lines = ['### Q4. The files\' hinge at the authors\' budget', '', RULES['Q4'], '']
   l = loaded.get('roll_damped_5e5')
   if l is None:
@@ -372,13 +373,13 @@ def q4_section(loaded: Dict[str, Loaded], claim_verdicts) -> List[str]:
   base = loaded.get('roll_damped')
   lines += ['| claim | 5e5 (learn fraction, Student, Mann–Whitney) | 1e5 (Student, '
             'Mann–Whitney) |', '|---|---|---|']
-  at_1e5 = dict(claim_verdicts(main_condition(base), ('mean', 'rank'))) if base else {}
-  for key, v in claim_verdicts(cond, ('learn', 'mean', 'rank')):
+  at_1e5 = dict(claims.claim_verdicts(main_condition(base), ('mean', 'rank'))) if base else {}
+  for key, v in claims.claim_verdicts(cond, ('learn', 'mean', 'rank')):
     lines.append(f'| {key} | **{v}** | {at_1e5.get(key, "not run")} |')
   return lines + ['']
 
 
-def sections(loaded: Dict[str, Loaded], claim_verdicts) -> List[str]:
+def sections(loaded: Dict[str, Loaded]) -> List[str]:
   """The second round's sections of the study's REPORT.md."""
   return (['## The second round', ''] + q1_section(loaded) + q2_section(loaded)
-          + q3_section(loaded) + q4_section(loaded, claim_verdicts))
+          + q3_section(loaded) + q4_section(loaded))

@@ -715,38 +715,38 @@ def _comparison(diff, p_holm, p_rank_holm, p_better, n=50, p=None, p_rank=None,
 def test_study_verdict_needs_the_mean_and_rank_tests_to_agree():
   """Constructed cases of the claims' rule: agreement gives the rule's outcome,
   disagreement 'tests disagree' (never 'confirmed'), too few runs no verdict."""
-  from results import study  # pylint: disable=g-import-not-at-top
-  c1, c4 = study.CLAIMS[0], study.CLAIMS[3]
+  from results import claims  # pylint: disable=g-import-not-at-top
+  c1, c4 = claims.CLAIMS[0], claims.CLAIMS[3]
   agree = _comparison(100.0, 0.001, 0.002, 0.8)
-  assert study.verdict(c1, [agree], agree) == 'confirmed'
-  assert study.verdict(c1, [_comparison(-100.0, 0.001, 0.002, 0.2)], None) == (
+  assert claims.verdict(c1, [agree], agree) == 'confirmed'
+  assert claims.verdict(c1, [_comparison(-100.0, 0.001, 0.002, 0.2)], None) == (
       'contradicted')
-  assert study.verdict(c1, [_comparison(100.0, 0.2, 0.5, 0.55)], None) == 'not confirmed'
+  assert claims.verdict(c1, [_comparison(100.0, 0.2, 0.5, 0.55)], None) == 'not confirmed'
   mean_only = _comparison(100.0, 0.001, 0.4, 0.55)
-  assert study.verdict(c1, [mean_only], mean_only) == 'tests disagree'
+  assert claims.verdict(c1, [mean_only], mean_only) == 'tests disagree'
   rank_only = _comparison(100.0, 0.3, 0.001, 0.7)
-  assert study.verdict(c1, [rank_only], rank_only) == 'tests disagree'
+  assert claims.verdict(c1, [rank_only], rank_only) == 'tests disagree'
   # The reference study's roll_damped C4: Student p = 0.074 (< 0.1), Mann–Whitney 0.48.
   damped = _comparison(130.0, 0.147, 0.476, 0.54, p=0.0737, p_rank=0.476)
-  assert study.verdict(c4, [damped], damped) == 'tests disagree'
+  assert claims.verdict(c4, [damped], damped) == 'tests disagree'
   assert 'Student\'s t meets the claim, Mann–Whitney shows neither' == (
-      study.disagreement(c4, [damped], damped))
+      claims.disagreement(c4, [damped], damped))
   both_near = _comparison(130.0, 0.147, 0.15, 0.6, p=0.07, p_rank=0.08)
-  assert study.verdict(c4, [both_near], both_near) == 'confirmed'
+  assert claims.verdict(c4, [both_near], both_near) == 'confirmed'
   both_sig = _comparison(130.0, 0.01, 0.02, 0.7)
-  assert study.verdict(c4, [both_sig], both_sig) == 'confirmed (and significant)'
+  assert claims.verdict(c4, [both_sig], both_sig) == 'confirmed (and significant)'
   small = _comparison(100.0, 0.001, 0.002, 0.8, n=5)
-  assert study.verdict(c1, [small], small) == (
+  assert claims.verdict(c1, [small], small) == (
       'too few runs (N = 5/5, below 21 per level): no verdict')
   # C2 (touch does not beat none): both tests see force beat none and not touch, and
   # Student's interval of touch − none stays below force's effect.
-  c2 = study.CLAIMS[1]
+  c2 = claims.CLAIMS[1]
   touch = _comparison(10.0, 0.6, 0.7, 0.52, lo=-40.0, hi=60.0)
-  assert study.verdict(c2, [touch], agree) == 'confirmed'
+  assert claims.verdict(c2, [touch], agree) == 'confirmed'
   wide = _comparison(10.0, 0.6, 0.7, 0.52, lo=-40.0, hi=160.0)  # hi above force's 100
-  assert study.verdict(c2, [wide], agree) == 'tests disagree'
+  assert claims.verdict(c2, [wide], agree) == 'tests disagree'
   for c in (mean_only, rank_only, damped):
-    assert not study.verdict(c1, [c], c).startswith('confirmed')
+    assert not claims.verdict(c1, [c], c).startswith('confirmed')
 
 
 def test_sweep_summary_says_when_the_tests_disagree():

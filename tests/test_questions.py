@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats as scipy_stats
 
+from results import claims
 from results import comparisons
 from results import measures
 from results import questions
@@ -68,17 +69,17 @@ def test_a_factorial_contrast_carries_the_effect_only_when_both_tests_agree():
 
 
 def test_q4_verdicts_need_fisher_student_and_mann_whitney_to_agree():
-  c1 = study.CLAIMS[0]
+  c1 = claims.CLAIMS[0]
   learns_more = _c(50.0, 0.3, 0.2, 0.6, learned=(15, 4), p_fisher_holm=0.004)
   tests = ('learn', 'mean', 'rank')
-  assert study.verdict(c1, [learns_more], learns_more, tests) == 'tests disagree'
-  assert study.disagreement(c1, [learns_more], learns_more, tests) == (
+  assert claims.verdict(c1, [learns_more], learns_more, tests) == 'tests disagree'
+  assert claims.disagreement(c1, [learns_more], learns_more, tests) == (
       'Fisher (learn fraction) meets the claim, Student\'s t shows neither, '
       'Mann–Whitney shows neither')
   # Without the learn test the same comparison is simply not confirmed.
-  assert study.verdict(c1, [learns_more], learns_more) == 'not confirmed'
+  assert claims.verdict(c1, [learns_more], learns_more) == 'not confirmed'
   all_three = _c(90.0, 0.01, 0.01, 0.75, learned=(15, 4), p_fisher_holm=0.004)
-  assert study.verdict(c1, [all_three], all_three, tests) == 'confirmed'
+  assert claims.verdict(c1, [all_three], all_three, tests) == 'confirmed'
   assert questions.learn_call(all_three) == '+'
   assert questions.learn_call(dataclasses.replace(all_three, p_fisher_holm=0.2)) == '0'
 
@@ -112,7 +113,7 @@ def test_q3_steps_are_the_committed_runs_compared_as_samples(loaded):
 
 
 def test_the_second_round_sections_state_their_rules_and_what_is_not_run(loaded):
-  text = '\n'.join(questions.sections(loaded, study.claim_verdicts))
+  text = '\n'.join(questions.sections(loaded))
   for key, rule in questions.RULES.items():
     assert f'### {key}.' in text and rule in text
   for directory in {s.directory for s in questions.SWEEPS} - set(loaded):
