@@ -1,4 +1,5 @@
-"""Test-time ablation (`results.ablate`) and retraining a sweep, on real tiny sweeps.
+"""Test-time ablation (`results.ablate`, `results.ablation_eval`) and retraining a sweep,
+on real tiny sweeps.
 
 One sweep (force and touch_null, two runs each in groups of two, 1000 samples of 50-step
 episodes, the paper's PPO with `--normalize_observations`) is trained by
@@ -21,6 +22,7 @@ from scipy import stats
 import hand_suite
 from experiment import layout
 from results import ablate
+from results import ablation_eval
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(REPO, 'run_experiment.py')
@@ -226,7 +228,7 @@ def test_shown_conditions_replace_only_the_tactile_entries():
     return hand_suite.load('hand', 'roll', task_kwargs={
         'sensing': 'force', 'random': 3, 'time_limit': 0.3})
   actions = np.random.RandomState(0).uniform(0, 0.5, size=(60, 9))
-  keys = ablate.tactile_keys(env().observation_spec(), 'force')
+  keys = ablation_eval.tactile_keys(env().observation_spec(), 'force')
   assert keys == [f'hand/finger_{i}/force' for i in range(3)]
 
   def episodes(shown):   # two episodes of 30 steps
@@ -237,18 +239,18 @@ def test_shown_conditions_replace_only_the_tactile_entries():
     shown.finish()
     return out
 
-  real = ablate.Shown(env(), 'real', keys)
+  real = ablation_eval.Shown(env(), 'real', keys)
   real_steps = episodes(real)
   assert len(real.recorded) == 2 and real.recorded[0].shape == (31, 3, 3)
   frames = lambda steps: np.stack([np.stack([ts.observation[k] for k in keys])
                                    for ts in steps])
   for e in range(2):
     np.testing.assert_array_equal(frames(real_steps[e]), real.recorded[e])
-  sources = ablate.previous_episodes(real.recorded)
+  sources = ablation_eval.previous_episodes(real.recorded)
   assert [id(x) for x in sources] == [id(real.recorded[1]), id(real.recorded[0])]
-  assert ablate.previous_episodes([1, 2, 3]) == [3, 1, 2]
+  assert ablation_eval.previous_episodes([1, 2, 3]) == [3, 1, 2]
   for condition in ('null', 'shift', 'mean', 'zeros'):
-    shown_steps = episodes(ablate.Shown(env(), condition, keys, sources, seed=1))
+    shown_steps = episodes(ablation_eval.Shown(env(), condition, keys, sources, seed=1))
     for e, (x_steps, y_steps) in enumerate(zip(shown_steps, real_steps)):
       got, source = frames(x_steps), sources[e]
       for x, y in zip(x_steps, y_steps):   # open loop: the same trajectory
