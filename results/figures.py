@@ -13,8 +13,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from experiment import layout
+from results import bootstrap
 from results import measures as measures_lib
-from results import stats
 from results import tables
 
 DPI = 200
@@ -109,7 +109,7 @@ def learning_curves(cond: measures_lib.Condition, smooth: int, n_resamples: int,
         np.stack([r.episodes['return'][:cond.length] for r in rs]), smooth)
     samples = np.stack([measures_lib.cumulative_samples(r.episodes['steps'])
                         [:cond.length] for r in rs]).mean(axis=0)
-    lo, hi = stats.bootstrap_ci_mean_columns(
+    lo, hi = bootstrap.bootstrap_ci_mean_columns(
         returns, 0.95, n_resamples, tables.rng_for(seed, cond.name, 'curve', level))
     label = f'{measures_lib.level_label(level)}, N={len(rs)}'
     for ax, x in ((ax_ep, episodes), (ax_s, samples)):

@@ -1,16 +1,13 @@
 """Statistics for comparing Monte Carlo runs of the sensing levels.
 
-Pure numpy / scipy functions, no I/O. Every bootstrap takes an explicit
-``rng`` (a ``numpy.random.Generator`` or an integer seed) so that figures and
-tables regenerate bit-for-bit from the same raw files.
+Pure numpy / scipy functions, no I/O: two-sample tests, each with its interval,
+proportions of runs that learn, Holm's adjustment and effect sizes. Bootstrap
+intervals and the IQM are `results.bootstrap`.
 
 References:
-  Efron, B. and Tibshirani, R. J. (1993). An Introduction to the Bootstrap.
-    Chapman & Hall. (percentile bootstrap interval, ch. 13)
   Agarwal, R., Schwarzer, M., Castro, P. S., Courville, A. and Bellemare, M. G.
     (2021). Deep reinforcement learning at the edge of the statistical
-    precipice. NeurIPS. (interquartile mean, stratified bootstrap,
-    probability of improvement; the `rliable` library)
+    precipice. NeurIPS. (probability of improvement; the `rliable` library)
   Student (1908). The probable error of a mean. Biometrika 6(1).
   Welch, B. L. (1947). The generalization of "Student's" problem when several
     different population variances are involved. Biometrika 34(1/2).
@@ -32,25 +29,17 @@ References:
 """
 
 import math
-from typing import Callable, Sequence, Tuple, Union
+from typing import Sequence, Tuple
 
 import numpy as np
 from scipy import special
 from scipy import stats as scipy_stats
 
-RngLike = Union[None, int, np.random.Generator]
-
 DEFAULT_CONFIDENCE = 0.95
-DEFAULT_RESAMPLES = 10_000
 
 
-def _rng(rng: RngLike) -> np.random.Generator:
-  if isinstance(rng, np.random.Generator):
-    return rng
-  return np.random.default_rng(rng)
-
-
-def _as_1d(x, name: str = 'x') -> np.ndarray:
+def as_sample(x, name: str = 'x') -> np.ndarray:
+  """``x`` as a one-dimensional float64 sample; ValueError if empty, not 1-D or not finite."""
   arr = np.asarray(x, dtype=np.float64)
   if arr.ndim != 1:
     raise ValueError(f'{name} must be one-dimensional, got shape {arr.shape}')
@@ -61,168 +50,10 @@ def _as_1d(x, name: str = 'x') -> np.ndarray:
   return arr
 
 
-def _check_confidence(confidence: float) -> None:
+def check_confidence(confidence: float) -> None:
+  """ValueError unless 0 < confidence < 1."""
   if not 0.0 < confidence < 1.0:
     raise ValueError(f'confidence must be in (0, 1), got {confidence}')
-
-
-# Rows x columns x resamples held at once by a batch of `bootstrap_ci_mean_columns`
-# (scipy materialises each resample; 2**23 float64 values = 64 MB).
-_BATCH_VALUES = 2 ** 23
-
-
-def bootstrap_ci_mean(x: Sequence[float],
-                      confidence: float = DEFAULT_CONFIDENCE,
-                      n_resamples: int = DEFAULT_RESAMPLES,
-                      rng: RngLike = 0) -> Tuple[float, float]:
-  """Percentile bootstrap confidence interval of the mean.
-
-  Resamples the values with replacement ``n_resamples`` times and returns the
-  (1 - confidence) / 2 and (1 + confidence) / 2 quantiles of the resampled
-  means (Efron & Tibshirani 1993, ch. 13): ``scipy.stats.bootstrap(
-  method='percentile')``.
-
-  Args:
-    x: One-dimensional sample, finite values.
-    confidence: Coverage of the interval, in (0, 1).
-    n_resamples: Number of bootstrap resamples (>= 1).
-    rng: A numpy Generator or an integer seed.
-
-  Returns:
-    (low, high) bounds of the interval; (x, x) for a single value.
-
-  Raises:
-    ValueError: If ``x`` is empty, not 1-D or not finite, or the confidence
-      or the number of resamples is out of range.
-  """
-  x = _as_1d(x)
-  lo, hi = bootstrap_ci_mean_columns(x[:, None], confidence, n_resamples, rng)
-  return float(lo[0]), float(hi[0])
-
-
-def bootstrap_ci_mean_columns(values: np.ndarray,
-                              confidence: float = DEFAULT_CONFIDENCE,
-                              n_resamples: int = DEFAULT_RESAMPLES,
-                              rng: RngLike = 0
-                              ) -> Tuple[np.ndarray, np.ndarray]:
-  """Percentile bootstrap CI of the mean of every column, resampling rows.
-
-  Rows are the independent units (runs) and columns the repeated measures
-  (episodes of a learning curve). One resample of the rows is shared by all
-  columns, so the band of a learning curve is the band of whole curves:
-  ``scipy.stats.bootstrap(method='percentile', axis=0)``, in batches that hold
-  at most ``_BATCH_VALUES`` resampled values.
-
-  Args:
-    values: Array of shape (n_rows, n_columns), finite values.
-    confidence: Coverage of the interval, in (0, 1).
-    n_resamples: Number of bootstrap resamples (>= 1).
-    rng: A numpy Generator or an integer seed.
-
-  Returns:
-    (low, high), two arrays of shape (n_columns,); with one row, that row.
-
-  Raises:
-    ValueError: If ``values`` is not a non-empty finite 2-D array, or the
-      confidence or number of resamples is out of range.
-  """
-  values = np.asarray(values, dtype=np.float64)
-  if values.ndim != 2 or values.shape[0] == 0 or values.shape[1] == 0:
-    raise ValueError(
-        f'values must be a non-empty 2-D array, got shape {values.shape}')
-  if not np.all(np.isfinite(values)):
-    raise ValueError('values contain NaN or infinite values')
-  _check_confidence(confidence)
-  if n_resamples < 1:
-    raise ValueError(f'n_resamples must be >= 1, got {n_resamples}')
-  if values.shape[0] == 1:  # scipy needs two rows; every resample is the one row
-    return values[0].copy(), values[0].copy()
-  batch = max(1, _BATCH_VALUES // values.size)
-  res = scipy_stats.bootstrap((values,), np.mean, n_resamples=n_resamples,
-                              batch=batch if batch < n_resamples else None,
-                              vectorized=True, axis=0, confidence_level=confidence,
-                              method='percentile', rng=_rng(rng))
-  ci = res.confidence_interval
-  return np.atleast_1d(ci.low), np.atleast_1d(ci.high)
-
-
-def iqm(x: np.ndarray, axis: int = -1) -> np.ndarray:
-  """Interquartile mean: the mean of the middle 50% of the values.
-
-  ``scipy.stats.trim_mean(x, 0.25)``: drops ``floor(0.25 n)`` values from each
-  end of the sorted sample and averages the rest, as the `rliable` library
-  (Agarwal et al. 2021) does. Robust to the outlier runs that the paper's
-  authors removed by hand.
-
-  Args:
-    x: Array of values; reduced along ``axis``.
-    axis: Axis to reduce.
-
-  Returns:
-    The IQM (a numpy scalar for 1-D input).
-
-  Raises:
-    ValueError: If the reduced axis is empty.
-  """
-  x = np.asarray(x, dtype=np.float64)
-  if x.shape[axis] == 0:
-    raise ValueError('iqm of an empty sample')
-  return scipy_stats.trim_mean(x, 0.25, axis=axis)
-
-
-def stratified_bootstrap_ci(
-    strata: Sequence[Sequence[float]],
-    statistic: Callable[..., np.ndarray] = iqm,
-    confidence: float = DEFAULT_CONFIDENCE,
-    n_resamples: int = DEFAULT_RESAMPLES,
-    rng: RngLike = 0) -> Tuple[float, float, float]:
-  """Stratified percentile bootstrap CI of a statistic of pooled strata.
-
-  Each stratum (in Agarwal et al. 2021: the runs of one task) is resampled
-  with replacement independently, keeping its size; the resampled strata are
-  pooled and the statistic of the pool is recorded: ``scipy.stats.bootstrap``
-  with one sample per stratum (``paired=False``, ``method='percentile'``). With
-  a single stratum this is the ordinary percentile bootstrap. A stratum of one
-  value enters every resample as itself.
-
-  Args:
-    strata: One or more one-dimensional samples.
-    statistic: Vectorised statistic ``f(array, axis=-1)``; default `iqm`.
-    confidence: Coverage of the interval, in (0, 1).
-    n_resamples: Number of bootstrap resamples (>= 1).
-    rng: A numpy Generator or an integer seed.
-
-  Returns:
-    (point estimate on the pooled data, low, high).
-
-  Raises:
-    ValueError: If there is no stratum, a stratum is empty or not finite, or
-      the confidence or number of resamples is out of range.
-  """
-  if len(strata) == 0:
-    raise ValueError('stratified_bootstrap_ci needs at least one stratum')
-  arrays = [_as_1d(s, f'stratum {i}') for i, s in enumerate(strata)]
-  _check_confidence(confidence)
-  if n_resamples < 1:
-    raise ValueError(f'n_resamples must be >= 1, got {n_resamples}')
-  point = float(statistic(np.concatenate(arrays), axis=-1))
-  varied = [s for s in arrays if s.size > 1]  # scipy resamples only these
-  if not varied:
-    return point, point, point
-
-  def pooled(*resampled, axis=-1):
-    parts, it = [], iter(resampled)
-    for s in arrays:
-      parts.append(next(it) if s.size > 1 else
-                   np.broadcast_to(s, resampled[0].shape[:-1] + (1,)))
-    return statistic(np.concatenate(parts, axis=axis), axis=axis)
-
-  res = scipy_stats.bootstrap(varied, pooled, n_resamples=n_resamples,
-                              vectorized=True, paired=False,
-                              confidence_level=confidence, method='percentile',
-                              rng=_rng(rng))
-  ci = res.confidence_interval
-  return point, float(ci.low), float(ci.high)
 
 
 def student_t(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
@@ -242,7 +73,7 @@ def student_t(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
   Raises:
     ValueError: If a sample is empty, not 1-D or not finite.
   """
-  res = scipy_stats.ttest_ind(_as_1d(x, 'x'), _as_1d(y, 'y'), equal_var=True)
+  res = scipy_stats.ttest_ind(as_sample(x, 'x'), as_sample(y, 'y'), equal_var=True)
   return float(res.statistic), float(res.pvalue)
 
 
@@ -262,7 +93,7 @@ def welch_t(x: Sequence[float], y: Sequence[float]) -> Tuple[float, float]:
   Raises:
     ValueError: If a sample is empty, not 1-D or not finite.
   """
-  res = scipy_stats.ttest_ind(_as_1d(x, 'x'), _as_1d(y, 'y'), equal_var=False)
+  res = scipy_stats.ttest_ind(as_sample(x, 'x'), as_sample(y, 'y'), equal_var=False)
   return float(res.statistic), float(res.pvalue)
 
 
@@ -285,7 +116,7 @@ def mann_whitney_u(x: Sequence[float],
   Raises:
     ValueError: If a sample is empty, not 1-D or not finite.
   """
-  res = scipy_stats.mannwhitneyu(_as_1d(x, 'x'), _as_1d(y, 'y'),
+  res = scipy_stats.mannwhitneyu(as_sample(x, 'x'), as_sample(y, 'y'),
                                  alternative='two-sided')
   return float(res.statistic), float(res.pvalue)
 
@@ -311,8 +142,8 @@ def student_ci(x: Sequence[float], y: Sequence[float],
     ValueError: If a sample is empty, not 1-D or not finite, or the
       confidence is out of range.
   """
-  x, y = _as_1d(x, 'x'), _as_1d(y, 'y')
-  _check_confidence(confidence)
+  x, y = as_sample(x, 'x'), as_sample(y, 'y')
+  check_confidence(confidence)
   if x.size + y.size < 3 or (np.ptp(x) == 0 and np.ptp(y) == 0):
     return float('nan'), float('nan')
   ci = scipy_stats.ttest_ind(x, y, equal_var=True).confidence_interval(confidence)
@@ -341,8 +172,8 @@ def welch_ci(x: Sequence[float], y: Sequence[float],
     ValueError: If a sample is empty, not 1-D or not finite, or the
       confidence is out of range.
   """
-  x, y = _as_1d(x, 'x'), _as_1d(y, 'y')
-  _check_confidence(confidence)
+  x, y = as_sample(x, 'x'), as_sample(y, 'y')
+  check_confidence(confidence)
   if x.size < 2 or y.size < 2 or (np.ptp(x) == 0 and np.ptp(y) == 0):
     return float('nan'), float('nan')
   ci = scipy_stats.ttest_ind(x, y, equal_var=False).confidence_interval(confidence)
@@ -369,8 +200,8 @@ def welch_contrast(samples: Sequence[Sequence[float]], weights: Sequence[float],
     If a sample has fewer than 2 values there is no variance to estimate: lo,
     hi, p and df are nan.
   """
-  _check_confidence(confidence)
-  xs = [_as_1d(x, f'samples[{i}]') for i, x in enumerate(samples)]
+  check_confidence(confidence)
+  xs = [as_sample(x, f'samples[{i}]') for i, x in enumerate(samples)]
   est = sum(w * float(x.mean()) for x, w in zip(xs, weights))
   if any(x.size < 2 for x in xs):
     nan = float('nan')
@@ -405,7 +236,7 @@ def wilson_ci(k: int, n: int,
     ValueError: If the counts or the confidence are out of range.
   """
   _check_counts(k, n)
-  _check_confidence(confidence)
+  check_confidence(confidence)
   ci = scipy_stats.binomtest(int(k), int(n)).proportion_ci(confidence, method='wilson')
   return float(ci.low), float(ci.high)
 
@@ -484,7 +315,7 @@ def pooled_std(x: Sequence[float], y: Sequence[float]) -> float:
   Raises:
     ValueError: If a sample is empty, not 1-D or not finite.
   """
-  x, y = _as_1d(x, 'x'), _as_1d(y, 'y')
+  x, y = as_sample(x, 'x'), as_sample(y, 'y')
   df = x.size + y.size - 2
   if df < 1:
     return float('nan')
@@ -550,7 +381,7 @@ def hedges_g(x: Sequence[float], y: Sequence[float]) -> float:
   Raises:
     ValueError: If a sample is empty, not 1-D or not finite.
   """
-  x, y = _as_1d(x, 'x'), _as_1d(y, 'y')
+  x, y = as_sample(x, 'x'), as_sample(y, 'y')
   df = x.size + y.size - 2
   if df < 2:
     return float('nan')
@@ -584,43 +415,6 @@ def probability_of_improvement(x: Sequence[float],
   """
   u, _ = mann_whitney_u(x, y)
   return u / (np.size(x) * np.size(y))
-
-
-def describe(x: Sequence[float],
-             confidence: float = DEFAULT_CONFIDENCE,
-             n_resamples: int = DEFAULT_RESAMPLES,
-             rng: RngLike = 0) -> dict:
-  """Summary of one group of runs.
-
-  Args:
-    x: One value per run.
-    confidence: Coverage of the bootstrap intervals.
-    n_resamples: Bootstrap resamples.
-    rng: A numpy Generator or an integer seed.
-
-  Returns:
-    Dict with n, mean, mean_ci_low, mean_ci_high, std (ddof=1; NaN for one
-    run), median, iqm, iqm_ci_low, iqm_ci_high.
-
-  Raises:
-    ValueError: If ``x`` is empty, not 1-D or not finite.
-  """
-  x = _as_1d(x)
-  gen = _rng(rng)
-  mean_lo, mean_hi = bootstrap_ci_mean(x, confidence, n_resamples, gen)
-  point, iqm_lo, iqm_hi = stratified_bootstrap_ci([x], iqm, confidence,
-                                                  n_resamples, gen)
-  return {
-      'n': int(x.size),
-      'mean': float(x.mean()),
-      'mean_ci_low': mean_lo,
-      'mean_ci_high': mean_hi,
-      'std': float(np.std(x, ddof=1)) if x.size > 1 else float('nan'),
-      'median': float(np.median(x)),
-      'iqm': point,
-      'iqm_ci_low': iqm_lo,
-      'iqm_ci_high': iqm_hi,
-  }
 
 
 def compare(x: Sequence[float], y: Sequence[float]) -> dict:

@@ -33,6 +33,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from results import bootstrap
 from results import measures as measures_lib
 from results import power as power_lib
 from results import stats
@@ -93,7 +94,7 @@ def level_rows(cond: measures_lib.Condition, measure: str, n_resamples: int,
   rows = []
   for level, v in cond.values[measure].items():
     row = {'measure': measure, 'kind': 'level', 'level': level}
-    row.update(stats.describe(v, 0.95, n_resamples,
+    row.update(bootstrap.describe(v, 0.95, n_resamples,
                               rng_for(seed, cond.name, measure, level)))
     row['min'], row['max'] = float(v.min()), float(v.max())
     row['mean_rad'] = cond.timing.rad(row['mean'])

@@ -613,11 +613,11 @@ def test_two_run_study_says_it_is_too_small_and_gives_no_verdict(tmp_path):
 def test_three_runs_keep_the_range_mark_through_rounding():
   """With 3 runs the 2.5% quantile is the mean of three copies of the smallest run,
   which (0.1 + 0.1 + 0.1) / 3 misses by an ulp: the mark is for equality to rounding."""
-  from results import stats  # pylint: disable=g-import-not-at-top
+  from results import bootstrap  # pylint: disable=g-import-not-at-top
   from results import tables  # pylint: disable=g-import-not-at-top
   x = [0.1, 0.7, 1.3]
   assert (0.1 + 0.1 + 0.1) / 3 != 0.1
-  d = stats.describe(x)
+  d = bootstrap.describe(x)
   assert (d['mean_ci_low'], d['mean_ci_high']) == pytest.approx((0.1, 1.3), rel=1e-12)
   assert tables._interval(d['mean_ci_low'], d['mean_ci_high'], (0.1, 1.3)).endswith('†')
   assert tables._interval(0.1 * (1 + 1e-9), 1.3, (0.1, 1.3)).endswith(']')
