@@ -12,7 +12,8 @@ Runs are read only through `experiment.layout`. One concern per module:
 - `results.tables`: per-level, per-pair and power tables as CSV and Markdown.
 - `results.figures`: learning curves, box plots, the utility across conditions.
 - `results.conditions`: one-parameter sweeps across task conditions.
-- `results.trimming`: the authors' trimming of runs, and its false-positive rate.
+- `results.trimming`: the authors' trimming of runs, its false-positive rate, and
+  their tables.
 - `results.report`: REPORT.md.
 - `results.analyze`: ``python -m results.analyze --results_dir=DIR`` regenerates
   all of the above from the raw run files.

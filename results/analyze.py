@@ -186,8 +186,8 @@ def _analyze_condition(results_dir: str, name: str, cond, n_resamples: int,
     files += figures.save(figures.trimmed_box(cond, applied, rule, seed), stem,
                           formats)
     trim_csv = os.path.join(results_dir, f'{name}_trim_authors.csv')
-    layout.atomic_write(trim_csv, tables.to_csv(tables.trimming_csv_rows(applied, null),
-                                                tables.TRIM_COLUMNS))
+    layout.atomic_write(trim_csv, tables.to_csv(trimming.csv_rows(applied, null),
+                                                trimming.CSV_COLUMNS))
     files.append(trim_csv)
     out['trim'] = {'rule': rule, 'applied': applied, 'null': null, 'figure': stem}
   return out

@@ -208,7 +208,7 @@ def _trim_section(links: _Links, conditions: Dict[str, dict]) -> List[str]:
     exact = ('the authors\' exact counts' if t['applied']['exact'] else
              f'counts scaled from the authors\' N={rule.n_runs} to this N')
     lines += [f'### {name}: the authors\' {rule.name} trimming ({exact})', '',
-              tables.trimming_md(c['condition'], t['applied'], rule, t['null']),
+              trimming.markdown(c['condition'], t['applied'], rule, t['null']),
               f'![{name} authors\' trimming]({links.rel(t["figure"])}.png)', '',
               f'*The runs the authors\' trimming keeps (not all runs).'
               f'{links.pdf(t["figure"])}*', '']

@@ -29,7 +29,7 @@ import io
 import math
 import warnings
 import zlib
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Sequence
 
 import numpy as np
 
@@ -457,37 +457,6 @@ def power_md(cond: measures_lib.Condition, tables: Dict[str, dict]) -> str:
   return '\n'.join(lines) + '\n' if any_row else ''
 
 
-def trimming_md(cond: measures_lib.Condition, applied: dict, rule, null: Optional[dict]
-                ) -> str:
-  """The authors' trimming applied to a condition, and its null false-positive rate."""
-  lines = ['| level | N | dropped lowest | dropped highest | kept | dropped runs '
-           '(last-episode return) | mean, all runs | mean, trimmed |',
-           '|---|---:|---:|---:|---:|---|---:|---:|']
-  for r in applied['levels']:
-    dropped = ', '.join(f'{name} ({fmt(v)})' for name, v in r['dropped']) or '—'
-    lines.append(f'| {r["level"]} | {r["n"]} | {r["low"]} | {r["high"]} | {r["kept"]} | '
-                 f'{dropped} | {fmt(r["mean"])} | {fmt(r["mean_trimmed"])} |')
-  lines += ['', '| X vs Y | X − Y, all runs | Student p, all runs | X − Y, trimmed | '
-            'Student p, trimmed (the authors\' "clean" p) |',
-            '|---|---:|---:|---:|---:|']
-  for r in applied['pairs']:
-    lines.append(f'| {r["level_x"]} vs {r["level_y"]} | {fmt(r["mean_diff"])} | '
-                 f'{fmt_p(r["p_student"])} | {fmt(r["mean_diff_trimmed"])} | '
-                 f'{fmt_p(r["p_student_trimmed"])} |')
-  if null is not None:
-    lines += ['', f'Under no true difference ({null["replicates"]} simulated studies, '
-              f'{null["n_runs"]} runs per level drawn with replacement from the '
-              f'{null["pool_size"]} pooled observed last-episode returns of '
-              f'{cond.name}, the authors\' exact counts):', '',
-              '| X vs Y | P(p < 0.05), trimmed | … and X better | P(p < 0.05), '
-              'untrimmed (control) |', '|---|---:|---:|---:|']
-    for r in null['pairs']:
-      lines.append(f'| {r["level_x"]} vs {r["level_y"]} | {r["trimmed"]:.3f} '
-                   f'(± {r["se"]:.3f}) | {r["trimmed_x_better"]:.3f} | '
-                   f'{r["untrimmed"]:.3f} |')
-  return '\n'.join(lines) + '\n'
-
-
 def utility_md(sweep, rows: List[dict]) -> str:
   """The utility table of a sweep, in Markdown."""
   hand = sweep.points[0][1].timing.dt is not None
@@ -501,33 +470,3 @@ def utility_md(sweep, rows: List[dict]) -> str:
                  f'{fmt(r["diff"])} [{fmt(r["diff_ci_low"])}, '
                  f'{fmt(r["diff_ci_high"])}] |{rps} {fmt_p(r["p_welch"])} |')
   return '\n'.join(lines) + '\n'
-
-
-def trimming_csv_rows(applied: dict, null: Optional[dict]) -> List[dict]:
-  """Rows of ``<condition>_trim_authors.csv``: one per level, one per pair."""
-  rows = []
-  for r in applied['levels']:
-    rows.append({'kind': 'level', 'level': r['level'], 'n': r['n'], 'low': r['low'],
-                 'high': r['high'], 'kept': r['kept'],
-                 'dropped_runs': ';'.join(name for name, _ in r['dropped']),
-                 'mean': r['mean'], 'mean_trimmed': r['mean_trimmed']})
-  null_pairs = {(p['level_x'], p['level_y']): p for p in (null or {}).get('pairs', [])}
-  for r in applied['pairs']:
-    row = {'kind': 'pair', **{k: r[k] for k in ('level_x', 'level_y', 'mean_diff',
-                                               'mean_diff_trimmed', 'p_student',
-                                               'p_student_trimmed')}}
-    p = null_pairs.get((r['level_x'], r['level_y']))
-    if p is not None:
-      row.update({'null_rate_trimmed': p['trimmed'],
-                  'null_rate_trimmed_x_better': p['trimmed_x_better'],
-                  'null_rate_untrimmed': p['untrimmed'],
-                  'null_replicates': null['replicates'], 'null_n_runs': null['n_runs']})
-    rows.append(row)
-  return rows
-
-
-TRIM_COLUMNS = ('kind', 'level', 'level_x', 'level_y', 'n', 'low', 'high', 'kept',
-                'dropped_runs', 'mean', 'mean_trimmed', 'mean_diff', 'mean_diff_trimmed',
-                'p_student', 'p_student_trimmed', 'null_rate_trimmed',
-                'null_rate_trimmed_x_better', 'null_rate_untrimmed', 'null_replicates',
-                'null_n_runs')
