@@ -7,7 +7,8 @@ files): Task 1 with the hinge springdamper (0.9 s, damping ratio 1) of every
 sensing file of the authors. All are one `Roll` task class with different
 arguments; the sensing level (`sensing.ALL_SENSING_LEVELS`) only adds tactile
 observables. Every physical parameter a study varies is a keyword argument of
-the factories (`TASK_KWARGS`), passed as `task_kwargs` of `hand_suite.load`.
+the factories (`TASK_KWARGS`; their checks: the `task_kwargs` module), passed as
+`task_kwargs` of `hand_suite.load`.
 
 Observations: every finger's joint positions and velocities, the tactile
 observables of the sensing level, and what `ball_observables` shows of the
@@ -54,6 +55,7 @@ from hand_suite import ball as ball_lib
 from hand_suite import environment as environment_lib
 from hand_suite import hand as hand_lib
 from hand_suite import sensing as sensing_lib
+from hand_suite import task_kwargs as kwargs_lib
 
 CONTROL_TIMESTEP = 0.01      # s (ours; the authors' files: 0.01 s x frame_skip 5 = 0.05 s)
 PHYSICS_TIMESTEP = 0.002     # s (ours; at the files' 0.01 s a 30000 N*m/rad spring diverges)
@@ -64,37 +66,15 @@ BALL_POS = (0.5, 0.5, 1.65)  # m, ball rest position (authors' model)
 SPRING_STIFFNESS = 30000.0   # N*m/rad, Task 2 (paper)
 FILES_HINGE_SPRINGDAMPER = (0.9, 1.0)  # s, damping ratio: the hinge of every sensing file (authors' files)
 INIT_NOISE = 0.1             # rad or m, half-width of the initial draw (authors' code)
-# What the policy sees of the ball: choice -> `ball.BallObservables` enabled (ours).
-BALL_OBSERVABLES = {
-    'all': ('position', 'velocity', 'angle', 'angular_velocity'),
-    'none': (),
-    'no_velocity': ('position', 'angle'),
-    'angle': ('angle',),
-}
-BALL_OBSERVABLES_VALID = ('one of ' + ', '.join(repr(c) for c in BALL_OBSERVABLES)
-                          + " (None = 'none')")
 GRAVITY = (0.0, 0.0, -9.8)   # m/s^2 (authors' model)
 SENSING_LEVELS = sensing_lib.SENSING_LEVELS
 ALL_SENSING_LEVELS = sensing_lib.ALL_SENSING_LEVELS
-
-# The task_kwargs and what is valid for each (sensor and input options: sensing.py).
-_KWARGS = {
-    'hinge_stiffness': 'a number >= 0 (N*m/rad)',
-    'hinge_damping': 'a number >= 0 (N*m*s/rad)',
-    'hinge_springdamper': 'None or (time constant s, damping ratio), both > 0',
-    'ball_mass': 'a number > 0 (kg)',
-    'ball_radius': 'a number > 0 (m)',
-    'ball_friction': 'a number >= 0 (sliding friction)',
-    'control_timestep': 'a number > 0 (s), a multiple of physics_timestep',
-    'physics_timestep': 'a number > 0 (s)',
-    'time_limit': 'a number > 0 (s), a multiple of control_timestep',
-    'init_noise': 'a number >= 0 (rad or m)',
-    'hinge_init_noise': 'None (= init_noise) or a number >= 0 (rad)',
-    'init_velocity_noise': 'a number >= 0 (rad/s or m/s)',
-    'ball_observables': BALL_OBSERVABLES_VALID,
-}
-TASK_KWARGS = (tuple(_KWARGS) + tuple(sensing_lib.SENSOR_OPTIONS)
-               + tuple(sensing_lib.INPUT_OPTIONS))
+# The task_kwargs: their names, what is valid and the check (`task_kwargs`).
+TASK_KWARGS = kwargs_lib.TASK_KWARGS
+BALL_OBSERVABLES = kwargs_lib.BALL_OBSERVABLES  # what the policy sees of the ball
+BALL_OBSERVABLES_VALID = kwargs_lib.BALL_OBSERVABLES_VALID
+check_task_kwargs = kwargs_lib.check_task_kwargs
+ball_observable_names = kwargs_lib.ball_observable_names
 
 SUITE = containers.TaggedTasks()
 
@@ -122,49 +102,6 @@ def roll_damped(sensing='none', random=None, environment_kwargs=None,
   """Task 1 with the authors' hinge springdamper (0.9 s, ratio 1) (files)."""
   return _load(sensing, random, environment_kwargs, task_kwargs,
                hinge_springdamper=FILES_HINGE_SPRINGDAMPER)
-
-
-def check_task_kwargs(task_kwargs):
-  """Validates task keyword arguments (the names in `TASK_KWARGS`).
-
-  Args:
-    task_kwargs: dict of name -> value.
-
-  Raises:
-    ValueError: in one line, for an unknown name (naming the valid ones) or
-      a bad value (naming what is valid).
-  """
-  unknown = sorted(set(task_kwargs) - set(TASK_KWARGS))
-  if unknown:
-    raise ValueError(f'unknown task_kwargs {unknown}; valid: sensing, random, '
-                     f'{", ".join(TASK_KWARGS)}')
-  for name, value in task_kwargs.items():
-    if name in sensing_lib.SENSOR_OPTIONS:
-      sensing_lib.SensorModel(**{name: value})
-    elif name in sensing_lib.INPUT_OPTIONS:
-      sensing_lib.TactileInput(**{name: value})
-    elif not _valid(name, value):
-      raise ValueError(f'{name} must be {_KWARGS[name]}, got {value!r}')
-
-
-def ball_observable_names(choice):
-  """The `ball.BallObservables` names a `ball_observables` choice enables.
-
-  Args:
-    choice: a key of `BALL_OBSERVABLES`, or None (= 'none').
-
-  Returns:
-    A tuple of observable names, in the ball's order.
-
-  Raises:
-    ValueError: an unknown choice (one line naming the valid ones).
-  """
-  if choice is None:
-    choice = 'none'
-  if not isinstance(choice, str) or choice not in BALL_OBSERVABLES:
-    raise ValueError(f'ball_observables must be {_KWARGS["ball_observables"]}, '
-                     f'got {choice!r}')
-  return BALL_OBSERVABLES[choice]
 
 
 def make_environment(task, random=None, environment_kwargs=None):
@@ -465,32 +402,6 @@ def _load(sensing, random, environment_kwargs, task_kwargs, **defaults):
               sensor_model=sensor_model, tactile_input=tactile_input,
               ball_observables=kw.get('ball_observables', 'all'))
   return make_environment(task, random, environment_kwargs)
-
-
-def _valid(name, value):
-  """Whether `value` is valid for the task_kwarg `name` of `_KWARGS`."""
-  if name == 'ball_observables':
-    return value is None or (isinstance(value, str) and value in BALL_OBSERVABLES)
-  if name in ('hinge_springdamper', 'hinge_init_noise') and value is None:
-    return True
-  if name == 'hinge_springdamper':
-    try:
-      pair = tuple(value)
-    except TypeError:
-      return False
-    return len(pair) == 2 and (pair == (0, 0) or all(
-        _number(v) and v > 0 for v in pair))
-  if not _number(value):
-    return False
-  if name in ('ball_mass', 'ball_radius', 'control_timestep',
-              'physics_timestep', 'time_limit'):
-    return value > 0
-  return value >= 0
-
-
-def _number(value):
-  return (isinstance(value, (int, float, np.number))
-          and not isinstance(value, bool) and bool(np.isfinite(value)))
 
 
 # The ufunc behind ndarray.clip (numpy's `_methods` calls exactly this for a float
