@@ -110,9 +110,11 @@ def level_order(levels: Sequence[str]) -> List[str]:
 
 def level_label(level: str) -> str:
   """The level and what it shows, e.g. 'touch_null (touch values, no information)'."""
-  real, kind = real_level_of(level), null_kind(level)
-  shows = _REAL_SHOWS.get(level) if real is None else (
-      f'{real} {_NULL_SHOWS[kind]}' if kind in _NULL_SHOWS else None)
+  kind = null_kind(level)
+  if kind is None:
+    shows = _REAL_SHOWS.get(level)
+  else:
+    shows = f'{real_level_of(level)} {_NULL_SHOWS[kind]}'
   return f'{level} ({shows})' if shows else level
 
 

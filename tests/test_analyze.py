@@ -17,6 +17,7 @@ import pytest
 
 from experiment import config as config_lib
 from experiment import layout
+import hand_suite
 from results import analyze
 from results import conditions
 from results import figures
@@ -682,6 +683,23 @@ def test_no_learn_threshold_outside_the_hand_domain(tmp_path):
   assert all(r['p_fisher'] == 'nan' for r in rows if r['kind'] == 'pair')
   md = open(os.path.join(root, 'balance_stats.md'), encoding='utf-8').read()
   assert 'No rate is defined outside the hand tasks' in md and 'Fisher' not in md
+
+
+def test_every_sensing_level_of_hand_suite_is_ordered_and_labelled():
+  """The display order is hand_suite's levels; each has a label saying what it shows,
+  a null control in its real level's words; a level hand_suite does not know keeps
+  its name and sorts last."""
+  assert measures.level_order(['zzz', *reversed(hand_suite.ALL_SENSING_LEVELS)]) == [
+      *hand_suite.ALL_SENSING_LEVELS, 'zzz']
+  for level in hand_suite.ALL_SENSING_LEVELS:
+    label = measures.level_label(level)
+    assert label.startswith(f'{level} (') and label.endswith(')'), label
+    kind = hand_suite.sensing.control(level)
+    assert measures.null_kind(level) == kind
+    if kind is not None:
+      assert label.startswith(f'{level} ({hand_suite.sensing.channel(level)} ')
+  assert measures.level_label('force_null') == 'force_null (force values, no information)'
+  assert measures.level_label('zzz') == 'zzz'
 
 
 def test_null_levels_pair_with_their_real_level_by_name():
