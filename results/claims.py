@@ -7,8 +7,8 @@ The claims (Mir, Marjaninejad and Valero-Cuevas):
   C4: 3D force is close to significantly better on Task 2.
 
 Each is tested on the variants of its task (`Claim.variants`, sweeps of
-`study.DESIGN`) by the rule of `RULES_TEXT`, with Student's t and Mann–Whitney (and
-for Q4, Fisher's exact test on the runs that learn) required to agree.
+`study.DESIGN`) by the rule of `RULES_TEXT`, with Student's t and Mann–Whitney (and, in
+the second round's Q4, Fisher's exact test on the runs that learn) required to agree.
 """
 
 import dataclasses
