@@ -92,10 +92,7 @@ def read_config(run_dir: str) -> dict:
 
 def eval_seed(config: dict) -> int:
   """The run's evaluation seed (``seeds.eval``; older configs: ``eval_env_seed``)."""
-  seeds = config.get('seeds')
-  if isinstance(seeds, dict) and 'eval' in seeds:
-    return int(seeds['eval'])
-  return int(config.get('eval_env_seed', 0))
+  return int(layout.recorded_seeds(config).get('eval', 0))
 
 
 def make_env(config: dict, seed: Optional[int] = None):

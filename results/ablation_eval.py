@@ -2,7 +2,7 @@
 
 Each run is evaluated as the sweep evaluates it (deterministic actions, the run's
 evaluation seed from its config.json, the members of its training group batched
-together, `experiment.worker.evaluate_batched`) on its condition with the real
+together, `experiment.evaluation.evaluate_batched`) on its condition with the real
 channel of its level (`touch` or `force`, with the run's task keywords: sensor model,
 input scaling, ball observables), showing the policy, in place of its tactile
 readings:
@@ -144,8 +144,10 @@ def ablate_group(run_dirs: Sequence[str], episodes: int,
   import torch  # pylint: disable=g-import-not-at-top
   torch.set_num_threads(1)
   from agents import ppo  # pylint: disable=g-import-not-at-top
+  from experiment import evaluation  # pylint: disable=g-import-not-at-top
   from experiment import worker  # pylint: disable=g-import-not-at-top
   configs = [layout.read_config(d) for d in run_dirs]
+  seeds = [layout.recorded_seeds(cfg)['eval'] for cfg in configs]
   level = configs[0]['sensing']
   channel = hand_suite.sensing.channel(level)
   agents = [ppo.load(os.path.join(d, layout.POLICY)) for d in run_dirs]
@@ -154,20 +156,19 @@ def ablate_group(run_dirs: Sequence[str], episodes: int,
   # its evaluation seed; re-seeded before each condition (the episodes of a fresh
   # build with that seed, `HandEnvironment.reseed`).
   envs = [worker.make_env(cfg.get('domain', hand_suite.DOMAIN), cfg['task'],
-                          cfg.get('task_kwargs') or {}, channel, cfg['seeds']['eval'])
-          for cfg in configs]
+                          cfg.get('task_kwargs') or {}, channel, seed)
+          for cfg, seed in zip(configs, seeds)]
   keys = tactile_keys(envs[0].observation_spec(), channel)
   dt = float(envs[0].control_timestep())
   rows = {d: [] for d in run_dirs}
   recorded = None
   for condition in CONDITIONS:
     shown = []
-    for i, (cfg, env) in enumerate(zip(configs, envs)):
-      env.reseed(cfg['seeds']['eval'])
+    for i, (seed, env) in enumerate(zip(seeds, envs)):
+      env.reseed(seed)
       shown.append(Shown(env, condition, keys,
-                         None if recorded is None else recorded[i],
-                         seed=cfg['seeds']['eval']))
-    results = worker.evaluate_batched(agents, shown, [episodes] * len(shown), dt)
+                         None if recorded is None else recorded[i], seed=seed))
+    results = evaluation.evaluate_batched(agents, shown, [episodes] * len(shown), dt)
     for env in shown:
       env.finish()
     if condition == 'real':

@@ -87,13 +87,12 @@ def _read_manifest(results_dir: str, warned: List[str]):
   if not os.path.exists(os.path.join(results_dir, layout.MANIFEST)):
     return None
   try:
-    manifest = layout.read_manifest(results_dir)
-    identity = manifest_lib.existing_identity(results_dir, manifest)
+    recorded = manifest_lib.read(results_dir)
   except layout.LayoutError as e:
     warned.append(f'{e} The report says the provenance is unknown, and no run is '
                   'planned.')
     return None
-  return manifest, identity
+  return recorded.manifest, recorded.identity
 
 
 def accepted_runs(results_dir: str, allow_extra: bool = False,
