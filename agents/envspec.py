@@ -97,6 +97,28 @@ def flatten_observation(obs, keys: Sequence[KeyPath], out: Optional[np.ndarray] 
   return np.concatenate(arrays, axis=None, out=out, casting='same_kind')
 
 
+def flatten_observations(observations: Sequence[Any], keys: Sequence[KeyPath],
+                         out: np.ndarray) -> np.ndarray:
+  """Flattens N observations into the rows of ``out`` (N, D), as ``flatten_observation``
+  does each one, in one call for flat dicts.
+
+  Args:
+    observations: N TimeStep observations.
+    keys: their key paths (``observation_keys``).
+    out: a C-contiguous float32 array of shape (N, D) to write into.
+
+  Returns:
+    ``out``.
+  """
+  if _all_top_level(keys):  # one concatenate over every member's entries
+    np.concatenate([obs[k] for obs in observations for k in keys], axis=None,
+                   out=out.reshape(-1), casting='same_kind')
+    return out
+  for i, obs in enumerate(observations):
+    flatten_observation(obs, keys, out=out[i])
+  return out
+
+
 def observation_signature(observation_spec) -> List[Tuple[str, List[int]]]:
   """The (name, shape) of each entry of an observation spec, in spec order.
 

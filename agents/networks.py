@@ -153,6 +153,34 @@ def value(x: torch.Tensor, vf_layers) -> torch.Tensor:
   return _mlp(x, vf_layers)[..., 0]
 
 
+class PolicyForward:
+  """Mean actions of N members for one input each, into buffers allocated once.
+
+  The same ``baddbmm`` and ``tanh`` kernels on the same shapes as ``policy_mean``
+  on an (N, 1, D) input, so the same numbers, without the per-call allocations.
+  Acting only: no autograd. Holds the layers it was given (views follow updates).
+  """
+
+  def __init__(self, pi_layers, n: int, obs_dim: int, act_dim: int):
+    self.layers = pi_layers
+    self.x = torch.zeros(n, 1, obs_dim)
+    self.x_np = self.x.numpy()[:, 0]
+    self.h = [torch.empty(n, 1, w.shape[2]) for w, _ in pi_layers]
+    self.mean = self.h[-1].numpy()[:, 0, :act_dim]
+
+  def __call__(self, inputs: np.ndarray) -> np.ndarray:
+    """inputs (N, D) float32 -> mean actions (N, A), a view overwritten by the next call."""
+    np.copyto(self.x_np, inputs)
+    x, last = self.x, len(self.h) - 1
+    with torch.no_grad():
+      for j, ((w, b), h) in enumerate(zip(self.layers, self.h)):
+        torch.baddbmm(b, x, w, out=h)
+        if j < last:
+          torch.tanh(h, out=h)
+        x = h
+    return self.mean
+
+
 class Net:
   """One batch of members' networks, parameters and optimiser."""
 

@@ -210,6 +210,8 @@ class BatchedPolicy:
     self._low, self._high = first._low, first._high  # pylint: disable=protected-access
     self._act_shape = first._act_shape  # pylint: disable=protected-access
     self._buf = np.zeros((self.n, self._layout.obs_dim), np.float32)
+    self._forward = networks.PolicyForward(self._pi_layers, self.n, self._layout.obs_dim,
+                                           self._layout.act_dim)
 
   def act(self, observations: Sequence[Any]) -> List[Optional[np.ndarray]]:
     """Deterministic actions for one observation per member.
@@ -230,18 +232,19 @@ class BatchedPolicy:
       raise ValueError(f'need {self.n} observations (None for members without), got '
                        f'{len(observations)}')
     buf = self._buf
-    for i, obs in enumerate(observations):
-      if obs is None:
-        buf[i] = 0.0  # computed and discarded: members do not mix in a batched forward
-      else:
-        envspec.flatten_observation(obs, self._keys, out=buf[i])
-        if not np.isfinite(buf[i]).all():
-          raise ValueError(f'member {i}: {_nonfinite_message(obs, self._keys)}')
+    if all(obs is not None for obs in observations):
+      envspec.flatten_observations(observations, self._keys, out=buf)
+    else:
+      for i, obs in enumerate(observations):
+        if obs is None:
+          buf[i] = 0.0  # computed and discarded: members do not mix in a batched forward
+        else:
+          envspec.flatten_observation(obs, self._keys, out=buf[i])
+    if not np.isfinite(buf).all():
+      i = int(np.flatnonzero(~np.isfinite(buf).all(1))[0])
+      raise ValueError(f'member {i}: {_nonfinite_message(observations[i], self._keys)}')
     x = buf if self._normalizer is None else self._normalizer.normalize(buf)
-    with torch.inference_mode():
-      mean = networks.policy_mean(torch.from_numpy(x.copy()).unsqueeze(1), self._pi_layers,
-                                  self._layout.act_dim)[:, 0]
-      u = mean.numpy().astype(np.float64)
+    u = self._forward(x).astype(np.float64)
     env_a = networks.to_env_action(u, self.config, self._low, self._high)
     return [None if obs is None else env_a[i].reshape(self._act_shape)
             for i, obs in enumerate(observations)]

@@ -190,13 +190,12 @@ def _rollout(envs: _Envs, net: networks.Net, gens, t_len: int, steps_done: int, 
   noise = np.stack([torch.randn(t_len + 1, a_dim, generator=g).numpy() for g in gens], 1)
   act_std = np.exp(net.log_std.detach().numpy())  # (N, A), fixed during the rollout
   following = np.zeros((n, d), np.float32)  # raw obs after the step (final obs at an end)
+  forward = networks.PolicyForward(net.pi, n, d, a_dim)
 
   def sample(inputs, z):
-    with torch.inference_mode():
-      mean = net.policy_mean(torch.from_numpy(inputs).unsqueeze(1)).squeeze(1).numpy()
-    return mean + act_std * z
+    return forward(inputs) + act_std * z
 
-  members, keys, act_shape = list(enumerate(envs.envs)), envs.keys, envs.act_shape
+  steps, keys = [env.step for env in envs.envs], envs.keys
   ep_return, ep_len, cfg = envs.ep_return, envs.ep_len, envs.cfg
   for t in range(t_len):
     b.observations[t], b.inputs[t] = envs.obs, envs.inputs
@@ -206,13 +205,13 @@ def _rollout(envs: _Envs, net: networks.Net, gens, t_len: int, steps_done: int, 
       a, b.noise[t] = sample(b.inputs[t], noise[t]), noise[t]
     b.actions[t] = a
     env_a = networks.to_env_action(a.astype(np.float64), cfg, envs.low, envs.high)
+    timesteps = [step(a_i) for step, a_i in zip(steps, env_a.reshape((n,) + envs.act_shape))]
+    envspec.flatten_observations([ts.observation for ts in timesteps], keys, out=following)
     rewards, resets = b.rewards[t], []
-    for i, env in members:
-      ts = env.step(env_a[i].reshape(act_shape))
+    for i, ts in enumerate(timesteps):
       rewards[i] = ts.reward
       ep_return[i] += float(ts.reward)  # a float64 sum, as numpy's
       ep_len[i] += 1
-      flatten_observation(ts.observation, keys, out=following[i])
       if ts.last():
         b.ends[t, i] = True
         b.terminals[t, i] = ts.discount == 0.0
@@ -222,7 +221,7 @@ def _rollout(envs: _Envs, net: networks.Net, gens, t_len: int, steps_done: int, 
                              **{'return': ep_return[i]}, length=ep_len[i],
                              wall_time_s=time.perf_counter() - start))
         ep_return[i], ep_len[i] = 0.0, 0
-        resets.append((i, env.reset().observation))
+        resets.append((i, envs.envs[i].reset().observation))
     np.copyto(envs.obs, following)
     for i, observation in resets:  # the obs returned: the reset's at an episode end
       flatten_observation(observation, keys, out=envs.obs[i])
