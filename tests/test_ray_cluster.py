@@ -30,7 +30,8 @@ from experiment import layout
 from experiment import reaper
 import test_experiment_sweeps as sweeps  # pylint: disable=g-bad-import-order
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
+    os.geteuid() != 0, reason='node B runs in a UTS namespace of its own, which needs root')]
 
 RAY = os.path.join(os.path.dirname(sys.executable), 'ray')
 HEAD_HOST = socket.gethostname()
