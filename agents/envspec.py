@@ -105,12 +105,12 @@ def flatten_observations(observations: Sequence[Any], keys: Sequence[KeyPath],
   Args:
     observations: N TimeStep observations.
     keys: their key paths (``observation_keys``).
-    out: a C-contiguous float32 array of shape (N, D) to write into.
+    out: a float32 array of shape (N, D) to write into.
 
   Returns:
     ``out``.
   """
-  if _all_top_level(keys):  # one concatenate over every member's entries
+  if _all_top_level(keys) and out.flags.c_contiguous:  # one concatenate for all members
     np.concatenate([obs[k] for obs in observations for k in keys], axis=None,
                    out=out.reshape(-1), casting='same_kind')
     return out

@@ -79,7 +79,7 @@ class Node:
                                     stdin=subprocess.DEVNULL, start_new_session=True)
     self.wait_started()
 
-  def wait_started(self, timeout=120):
+  def wait_started(self, timeout=300):
     deadline = time.time() + timeout
     while time.time() < deadline:
       self.log.seek(0)
@@ -151,7 +151,7 @@ def wait_for_nodes(address, alive):
   import ray  # pylint: disable=g-import-not-at-top
   ray.init(address=address, log_to_driver=False)
   try:
-    deadline = time.time() + 60
+    deadline = time.time() + 120
     while time.time() < deadline:
       if sum(bool(n.get('Alive')) for n in ray.nodes()) == alive:
         return
