@@ -118,6 +118,9 @@ class Node:
     if self.process.poll() is None:
       self.process.kill()
       self.process.wait(10)
+    deadline = time.time() + 10  # until the killed ones are gone (they write logs)
+    while time.time() < deadline and any(reaper.alive(p) for p in self.processes()):
+      time.sleep(0.2)
     self.log.close()
 
 
@@ -140,6 +143,7 @@ def _cmdline(pid):
 
 def node_env(extra_path=None):
   env = {k: v for k, v in os.environ.items() if not k.startswith('RAY_')}
+  env['RAY_DASHBOARD_STARTUP_TIMEOUT_S'] = '300'  # Ray's 60 s is short on a loaded machine
   env.pop('PYTHONPATH', None)  # the nodes get our code from the driver's working_dir only
   if extra_path:
     env['PYTHONPATH'] = extra_path
