@@ -26,7 +26,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # Run in a fresh process inside one tree: prints {"cpu_s": ..., "digests": {...}}.
 CHILD = r'''
-import csv, hashlib, io, json, sys, tempfile, time
+import csv, hashlib, inspect, io, json, sys, tempfile, time
 from experiment import config as config_lib, worker
 runs, steps, episodes = (int(x) for x in sys.argv[1:4])
 cfg = config_lib.make_config(tasks='roll', sensing='force', num_runs=runs,
@@ -34,19 +34,26 @@ cfg = config_lib.make_config(tasks='roll', sensing='force', num_runs=runs,
                              results_dir=tempfile.mkdtemp())
 specs = config_lib.plan_runs(cfg)
 events = []
+ids = [s.run_id for s in specs]
+# Older trees take a faults argument and emit tuples; newer ones emit dataclasses.
+args = ((specs, ids, None, events.append)
+        if 'faults' in inspect.signature(worker.run_group).parameters
+        else (specs, ids, events.append))
 cpu = time.process_time()
-worker.run_group(specs, [s.run_id for s in specs], None, events.append)
+worker.run_group(*args)
 cpu = time.process_time() - cpu
 digests = {}
-for kind, *rest in events:
+for e in events:
+  kind = e[0] if isinstance(e, tuple) else type(e).__name__.lower()
   if kind == 'failure':
-    raise SystemExit(f'{kind}: {rest}')
+    raise SystemExit(f'{kind}: {e}')
   if kind != 'result':
     continue
-  files = rest[0]['files']
+  run_id, files = ((e[1]['run_id'], e[1]['files']) if isinstance(e, tuple)
+                   else (e.run_id, e.files))
   rows = list(csv.reader(io.StringIO(files['episodes.csv'])))
   episodes_text = '\n'.join(','.join(r[:-1]) for r in rows)  # wall_time_s is last
-  digests[rest[0]['run_id']] = [
+  digests[run_id] = [
       hashlib.sha256(x if isinstance(x, bytes) else x.encode()).hexdigest()
       for x in (episodes_text, files['eval.csv'], files['policy.pt'])]
 print(json.dumps({'cpu_s': cpu, 'digests': digests}))

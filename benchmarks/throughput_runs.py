@@ -141,6 +141,7 @@ def group_row(runs, steps, eval_episodes):
   import mujoco  # pylint: disable=g-import-not-at-top
   from experiment import config as config_lib  # pylint: disable=g-import-not-at-top
   from experiment import worker  # pylint: disable=g-import-not-at-top
+  from experiment import events as experiment_events  # pylint: disable=g-import-not-at-top
   from hand_suite import environment  # pylint: disable=g-import-not-at-top
   out_dir = tempfile.mkdtemp(prefix='hand_suite_share_')
   cfg = config_lib.make_config(tasks='roll', sensing='force', num_runs=runs,
@@ -167,17 +168,18 @@ def group_row(runs, steps, eval_episodes):
       setattr(mujoco, n, timed(originals[n]))
     environment.HandEnvironment.step = lambda env, action: recorder(env, action)
     cpu = time.process_time()
-    worker.run_group(specs, [s.run_id for s in specs], None, events.append)
+    worker.run_group(specs, [s.run_id for s in specs], events.append)
     cpu = time.process_time() - cpu
   finally:
     environment.HandEnvironment.step = step
     for n in names:
       setattr(mujoco, n, originals[n])
     shutil.rmtree(out_dir, ignore_errors=True)
-  failures = [e for e in events if e[0] == 'failure']
+  failures = [e for e in events if isinstance(e, experiment_events.Failure)]
   if failures:
-    raise RuntimeError(f'in-process group: a run failed: {failures[0][2]}')
-  samples = sum(int(e[1]['summary']['train_samples']) for e in events if e[0] == 'result')
+    raise RuntimeError(f'in-process group: a run failed: {failures[0].line}')
+  samples = sum(int(e.summary['train_samples']) for e in events
+                if isinstance(e, experiment_events.Result))
   control_steps = sum(recorder.counts.values())
   return ({'cpu_s': cpu, 'physics_s': spent[0], 'calls': spent[1], 'samples': samples,
            'control_steps': control_steps, 'share': spent[0] / cpu,
