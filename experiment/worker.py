@@ -1,18 +1,9 @@
 """The worker side: build the envs, train a group of runs, evaluate, serialise.
 
-Workers compute everything and hand back events holding bytes; only the driver writes
-files, so a Ray cluster needs no shared filesystem. Events, in the order they occur:
-
-    ('progress', {run_id: samples}, s)  after every update of the group's training
-                                    (s: seconds since training started) and after
-                                    every evaluation episode (s: None)
-    ('result', result)              a finished run: dict(run_id, files, summary)
-    ('failure', run_id, error, line, repeats)
-                                    a run that failed: error is the traceback, line
-                                    one line for the log (`describe_failure`),
-                                    repeats whether a rerun would fail again
-    ('composition', run_id)         a member trained only so that its group keeps its
-                                    composition (finished earlier; not written again)
+A group runs in a worker process (local or Ray) and hands back `experiment.events`
+holding bytes: progress after every update and evaluation episode, then a result, a
+failure or a composition-only note per member. Before any work the driver checks each
+condition here too (`check_condition`), on the env the runs will train on.
 """
 
 import json
@@ -25,17 +16,21 @@ import time
 import traceback
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
+import hand_suite
 import numpy as np
 
-from experiment import faults as faults_lib
+from experiment import events
+from experiment import faults
 from experiment import layout
 from experiment import provenance
-from experiment.config import HAND_DOMAIN
 from experiment.config import SEED_RULE
 from experiment.config import RunSpec
 from experiment.config import SweepError
+from experiment.evaluation import evaluate
+from experiment.evaluation import evaluate_batched
+from experiment.evaluation import rotation
 
-Emit = Callable[[tuple], None]
+Emit = Callable[[events.Event], None]
 
 
 def make_env(domain: str, task: str, task_kwargs: Mapping[str, Any], sensing: str,
@@ -52,8 +47,7 @@ def make_env(domain: str, task: str, task_kwargs: Mapping[str, Any], sensing: st
   Returns:
     A dm_env.Environment.
   """
-  if domain == HAND_DOMAIN:
-    import hand_suite  # pylint: disable=g-import-not-at-top
+  if domain == hand_suite.DOMAIN:
     return hand_suite.load(domain, task, task_kwargs={**dict(task_kwargs),
                                                       'sensing': sensing, 'random': random})
   from dm_control import suite  # pylint: disable=g-import-not-at-top
@@ -208,11 +202,11 @@ def describe_failure(e: BaseException, spec: RunSpec) -> Tuple[str, bool]:
   numbers (a physics divergence, a non-finite loss, NaN actions or observations,
   any ValueError or ArithmeticError) repeats on the same machine: the line says so
   and names the task keywords that likely caused it. Only errors from outside
-  (OSError, MemoryError, a test fault) may pass on a rerun.
+  (OSError, MemoryError) may pass on a rerun.
   """
   from dm_control.rl import control  # pylint: disable=g-import-not-at-top
   what = _one_line(e)
-  if isinstance(e, (OSError, MemoryError, faults_lib.InjectedFault)):
+  if isinstance(e, (OSError, MemoryError)):
     return f'{what}; this may pass on a rerun', False
   kwargs = dict(spec.task_kwargs)
   if isinstance(e, (control.PhysicsError, FloatingPointError, ArithmeticError)) or (
@@ -225,103 +219,7 @@ def describe_failure(e: BaseException, spec: RunSpec) -> Tuple[str, bool]:
           f'{layout.FAILURES})'), True
 
 
-def evaluate(agent, env, episodes: int, rotation_scale: Optional[float],
-             on_episode: Optional[Callable[[int], None]] = None) -> List[Dict[str, float]]:
-  """Runs deterministic episodes of a policy.
-
-  Args:
-    agent: has `act(observation, deterministic=True)`.
-    env: a dm_env.Environment.
-    episodes: how many episodes.
-    rotation_scale: control timestep for the hand tasks (rotation = return * it), or None.
-    on_episode: called with the episode's steps after each episode.
-
-  Returns:
-    Rows with keys episode (1-based), return, rotation_rad.
-  """
-  rows = []
-  for episode in range(1, episodes + 1):
-    timestep = env.reset()
-    total, steps = 0.0, 0
-    while not timestep.last():
-      timestep = env.step(agent.act(timestep.observation, deterministic=True))
-      total += float(timestep.reward or 0.0)
-      steps += 1
-    rows.append({'episode': episode, 'return': total,
-                 'rotation_rad': _rotation(total, rotation_scale)})
-    if on_episode is not None:
-      on_episode(steps)
-  return rows
-
-
-def evaluate_batched(agents, envs, episodes: Sequence[int], rotation_scale: Optional[float],
-                     on_episode: Optional[Callable[[int, int], None]] = None
-                     ) -> List[List[Dict[str, float]]]:
-  """`evaluate` for N trained agents at once, one batched policy forward per step.
-
-  Each env is reset and stepped exactly as `evaluate` does it alone (the same calls
-  in the same order per env), so member i's rows are `evaluate(agents[i], envs[i],
-  ...)`'s up to the rounding of the batched kernels (see `ppo.BatchedPolicy`).
-  Members whose episodes end at different steps are handled: a member whose
-  episodes are all done is no longer stepped.
-
-  Args:
-    agents: N `ppo.Agent` of one config and spec (e.g. one training group).
-    envs: N dm_env.Environments, one per agent (each its own seed).
-    episodes: N episode counts.
-    rotation_scale: as for `evaluate`.
-    on_episode: called as on_episode(member_index, steps) after each episode.
-
-  Returns:
-    N lists of rows, as `evaluate` returns them.
-  """
-  from agents import ppo  # pylint: disable=g-import-not-at-top
-  n = len(agents)
-  if len(envs) != n or len(episodes) != n:
-    raise ValueError(f'need one env and one episode count per agent: {n} agents, '
-                     f'{len(envs)} envs, {len(episodes)} episode counts')
-  policy = ppo.BatchedPolicy(agents)
-  rows = [[] for _ in range(n)]
-  timesteps, totals, steps = [None] * n, [0.0] * n, [0] * n
-
-  def start(i):
-    """Resets env i for its next episode (recording any episode that is over at once)."""
-    while len(rows[i]) < episodes[i]:
-      timesteps[i], totals[i], steps[i] = envs[i].reset(), 0.0, 0
-      if not timesteps[i].last():
-        return
-      finish(i)
-    timesteps[i] = None
-
-  def finish(i):
-    rows[i].append({'episode': len(rows[i]) + 1, 'return': totals[i],
-                    'rotation_rad': _rotation(totals[i], rotation_scale)})
-    if on_episode is not None:
-      on_episode(i, steps[i])
-
-  for i in range(n):
-    start(i)
-  while any(ts is not None for ts in timesteps):
-    actions = policy.act([None if ts is None else ts.observation for ts in timesteps])
-    for i, action in enumerate(actions):
-      if action is None:
-        continue
-      timestep = envs[i].step(action)
-      totals[i] += float(timestep.reward or 0.0)
-      steps[i] += 1
-      timesteps[i] = timestep
-      if timestep.last():
-        finish(i)
-        start(i)
-  return rows
-
-
-def _rotation(ret, scale) -> float:
-  return float(ret) * scale if scale is not None else float('nan')
-
-
-def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
-              faults: Optional[Mapping[str, str]], emit: Emit) -> None:
+def run_group(specs: Sequence[RunSpec], needed: Sequence[str], emit: Emit) -> None:
   """Trains and evaluates a planned group together, then serialises its needed runs.
 
   The group is one `ppo.train_batched` call, whose members are exactly `specs` (the
@@ -332,26 +230,21 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
     specs: the planned group: runs of one condition and sensing level.
     needed: run ids to evaluate and return; the other members are trained only to
       keep the composition.
-    faults: test-only faults, run_id -> 'raise' | 'exit' (see experiment.faults).
-    emit: receives the events listed in the module docstring.
+    emit: receives the group's `experiment.events`, in their order.
   """
   import torch  # pylint: disable=g-import-not-at-top
   torch.set_num_threads(1)
   from agents import ppo  # pylint: disable=g-import-not-at-top
-  faults = dict(faults or {})
   needed = set(needed)
-  faults_lib.exit_if_faulted(needed, faults)
+  emit = faults.inject(needed, emit)  # the tests' HAND_SUITE_TEST_FAULT; else emit itself
   cfg = ppo.PPOConfig.from_dict(json.loads(specs[0].ppo_config))
 
   def build(members):
     built = []
     for spec in members:
       try:
-        env = make_env(spec.domain, spec.task, dict(spec.task_kwargs), spec.sensing,
-                       spec.env_seed)
-        if faults.get(spec.run_id) == 'raise':
-          env = faults_lib.FaultyEnv(env, spec.run_id)
-        built.append((spec, env))
+        built.append((spec, make_env(spec.domain, spec.task, dict(spec.task_kwargs),
+                                     spec.sensing, spec.env_seed)))
       except Exception:  # pylint: disable=broad-except
         if spec.run_id in needed:
           _emit_failure(emit, spec)
@@ -368,8 +261,8 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
     def on_update(i, diagnostics):
       if i == len(members) - 1:  # one event per update for the whole group
         steps = min(int(diagnostics['steps']), members[0][0].total_steps)
-        emit(('progress', {spec.run_id: steps - last[0] for spec, _ in members},
-              time.time() - start))
+        emit(events.Progress({spec.run_id: steps - last[0] for spec, _ in members},
+                             time.time() - start))
         last[0] = steps
 
     agents = ppo.train_batched([env for _, env in members], cfg, members[0][0].total_steps,
@@ -405,16 +298,14 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str],
         [(spec, env, agent) for (spec, env), agent, _ in runs], emit)
     for (spec, env), agent, history in runs:
       if spec.run_id not in needed:
-        emit(('composition', spec.run_id))
+        emit(events.Composition(spec.run_id))
         continue
-      if faults.get(spec.run_id) == 'stall':
-        faults_lib.stall()
       try:
-        if isinstance(evaluated[spec.run_id], tuple):
-          emit(('failure', spec.run_id, *evaluated[spec.run_id]))
+        if isinstance(evaluated[spec.run_id], events.Failure):
+          emit(evaluated[spec.run_id])
           continue
-        emit(('result', finish_run(spec, env, agent, history, train_time, group, cfg,
-                                   evaluated[spec.run_id], eval_time)))
+        emit(finish_run(spec, env, agent, history, train_time, group, cfg,
+                        evaluated[spec.run_id], eval_time))
       except Exception:  # pylint: disable=broad-except
         _emit_failure(emit, spec)
 
@@ -427,16 +318,16 @@ def evaluate_group(runs, emit: Emit):
   bit for bit, without the build: about 0.06 s for a later build of the same hand
   model in a process, the compile reused, 0.24 s for the first; see
   `hand_suite.environment`), or a fresh env where that cannot be done (suite
-  domains, test faults). If the batched evaluation raises, each run is
-  evaluated alone on a fresh env, so a failure fails only its own run.
+  domains). If the batched evaluation raises, each run is evaluated alone on a
+  fresh env, so a failure fails only its own run.
 
   Args:
     runs: (spec, training env, agent) of the runs to evaluate.
-    emit: receives a ('progress', {run_id: steps}, None) event after every episode.
+    emit: receives an `events.Progress` (seconds None) after every episode.
 
   Returns:
-    ({run_id: eval rows, or (traceback, line, repeats) of the failure}, eval wall
-    time in s, the same for every run of the group).
+    ({run_id: eval rows, or the run's `events.Failure`}, eval wall time in s, the
+    same for every run of the group).
   """
   start = time.time()
   out, ready = {}, []
@@ -456,7 +347,7 @@ def evaluate_group(runs, emit: Emit):
     ready.append((spec, eval_env, agent, _scale(spec, env), fresh))
 
   def progress(spec):
-    return lambda steps: emit(('progress', {spec.run_id: steps}, None))
+    return lambda steps: emit(events.Progress({spec.run_id: steps}))
 
   if ready:
     scales = {scale for _, _, _, scale, _ in ready}
@@ -483,21 +374,20 @@ def evaluate_group(runs, emit: Emit):
   return out, time.time() - start
 
 
-def _failure(spec: RunSpec) -> Tuple[str, str, bool]:
-  """(traceback, line, repeats) of the exception being handled, for run `spec`."""
-  e = sys.exc_info()[1]
-  line, repeats = describe_failure(e, spec)
-  return traceback.format_exc(), line, repeats
+def _failure(spec: RunSpec) -> events.Failure:
+  """The failure of run `spec` by the exception being handled."""
+  line, repeats = describe_failure(sys.exc_info()[1], spec)
+  return events.Failure(spec.run_id, traceback.format_exc(), line, repeats)
 
 
 def _emit_failure(emit: Emit, spec: RunSpec) -> None:
-  emit(('failure', spec.run_id, *_failure(spec)))
+  emit(_failure(spec))
 
 
 def _reseeded(env, seed: int):
   """`env` re-seeded as a fresh build with `seed` (`HandEnvironment.reseed`), or None."""
   reseed = getattr(env, 'reseed', None)
-  if reseed is None or isinstance(env, faults_lib.FaultyEnv):
+  if reseed is None:
     return None
   try:
     reseed(seed)
@@ -508,20 +398,16 @@ def _reseeded(env, seed: int):
 
 def _scale(spec: RunSpec, env) -> Optional[float]:
   """The rotation scale of a run: the control timestep for the hand tasks, else None."""
-  return float(env.control_timestep()) if spec.domain == HAND_DOMAIN else None
+  return float(env.control_timestep()) if spec.domain == hand_suite.DOMAIN else None
 
 
 def finish_run(spec: RunSpec, env, agent, history, train_time: float,
                group: List[str], cfg, eval_rows: List[Dict[str, float]],
-               eval_time: float) -> Dict[str, Any]:
-  """Serialises a trained and evaluated run's files.
-
-  Returns:
-    dict(run_id, files (name -> bytes or str), summary).
-  """
+               eval_time: float) -> events.Result:
+  """Serialises a trained and evaluated run's files."""
   scale = _scale(spec, env)
   episodes = [{'episode': int(r['episode']), 'steps': int(r['steps']),
-               'return': float(r['return']), 'rotation_rad': _rotation(r['return'], scale),
+               'return': float(r['return']), 'rotation_rad': rotation(r['return'], scale),
                'wall_time_s': float(r['wall_time_s'])} for r in history]
   policy = agent.to_bytes()  # the policy as training left it
   returns = [r['return'] for r in episodes]
@@ -545,17 +431,16 @@ def finish_run(spec: RunSpec, env, agent, history, train_time: float,
       cpu=provenance.cpu_info(), versions=provenance.package_versions(),
       host=socket.gethostname(), summary=summary)
   time_limit = getattr(getattr(env, 'task', None), 'time_limit', None)
-  if spec.domain == HAND_DOMAIN and time_limit is not None:
+  if spec.domain == hand_suite.DOMAIN and time_limit is not None:
     config['time_limit'] = float(time_limit)   # the task's (rad/s need the trial length)
   files = {layout.EPISODES: layout.csv_text(layout.EPISODE_COLUMNS, episodes),
            layout.EVAL: layout.csv_text(layout.EVAL_COLUMNS, eval_rows),
            layout.POLICY: policy,
            layout.CONFIG: layout.json_text(config)}
-  return dict(run_id=spec.run_id, files=files, summary=summary)
+  return events.Result(spec.run_id, files, summary)
 
 
-def iter_group(specs: Sequence[RunSpec], needed: Sequence[str],
-               faults: Optional[Mapping[str, str]]) -> Iterator[tuple]:
+def iter_group(specs: Sequence[RunSpec], needed: Sequence[str]) -> Iterator[events.Event]:
   """`run_group` as a generator of its events (for Ray's streaming generators).
 
   The group runs in a thread of this process, so events are yielded while it trains.
@@ -563,21 +448,21 @@ def iter_group(specs: Sequence[RunSpec], needed: Sequence[str],
   Raises:
     RuntimeError: run_group itself failed (the message holds its traceback).
   """
-  events = queue.Queue()
+  pending = queue.Queue()
 
   def target():
     try:
-      run_group(specs, needed, faults, events.put)
+      run_group(specs, needed, pending.put)
     except BaseException:  # pylint: disable=broad-except
-      events.put(('crash', traceback.format_exc()))
+      pending.put(events.Crash(traceback.format_exc()))
     finally:
-      events.put(None)
+      pending.put(None)
 
   threading.Thread(target=target, daemon=True).start()
   while True:
-    event = events.get()
+    event = pending.get()
     if event is None:
       return
-    if event[0] == 'crash':
-      raise RuntimeError(event[1])
+    if isinstance(event, events.Crash):
+      raise RuntimeError(event.traceback)
     yield event

@@ -87,13 +87,12 @@ def _read_manifest(results_dir: str, warned: List[str]):
   if not os.path.exists(os.path.join(results_dir, layout.MANIFEST)):
     return None
   try:
-    manifest = layout.read_manifest(results_dir)
-    identity = manifest_lib.existing_identity(results_dir, manifest)
+    recorded = manifest_lib.read(results_dir)
   except layout.LayoutError as e:
     warned.append(f'{e} The report says the provenance is unknown, and no run is '
                   'planned.')
     return None
-  return manifest, identity
+  return recorded.manifest, recorded.identity
 
 
 def accepted_runs(results_dir: str, allow_extra: bool = False,
@@ -186,8 +185,8 @@ def _analyze_condition(results_dir: str, name: str, cond, n_resamples: int,
     files += figures.save(figures.trimmed_box(cond, applied, rule, seed), stem,
                           formats)
     trim_csv = os.path.join(results_dir, f'{name}_trim_authors.csv')
-    layout.atomic_write(trim_csv, tables.to_csv(tables.trimming_csv_rows(applied, null),
-                                                tables.TRIM_COLUMNS))
+    layout.atomic_write(trim_csv, tables.to_csv(trimming.csv_rows(applied, null),
+                                                trimming.CSV_COLUMNS))
     files.append(trim_csv)
     out['trim'] = {'rule': rule, 'applied': applied, 'null': null, 'figure': stem}
   return out

@@ -17,6 +17,7 @@ import pytest
 
 from experiment import config as config_lib
 from experiment import layout
+import hand_suite
 from results import analyze
 from results import conditions
 from results import figures
@@ -613,11 +614,11 @@ def test_two_run_study_says_it_is_too_small_and_gives_no_verdict(tmp_path):
 def test_three_runs_keep_the_range_mark_through_rounding():
   """With 3 runs the 2.5% quantile is the mean of three copies of the smallest run,
   which (0.1 + 0.1 + 0.1) / 3 misses by an ulp: the mark is for equality to rounding."""
-  from results import stats  # pylint: disable=g-import-not-at-top
+  from results import bootstrap  # pylint: disable=g-import-not-at-top
   from results import tables  # pylint: disable=g-import-not-at-top
   x = [0.1, 0.7, 1.3]
   assert (0.1 + 0.1 + 0.1) / 3 != 0.1
-  d = stats.describe(x)
+  d = bootstrap.describe(x)
   assert (d['mean_ci_low'], d['mean_ci_high']) == pytest.approx((0.1, 1.3), rel=1e-12)
   assert tables._interval(d['mean_ci_low'], d['mean_ci_high'], (0.1, 1.3)).endswith('†')
   assert tables._interval(0.1 * (1 + 1e-9), 1.3, (0.1, 1.3)).endswith(']')
@@ -684,6 +685,23 @@ def test_no_learn_threshold_outside_the_hand_domain(tmp_path):
   assert 'No rate is defined outside the hand tasks' in md and 'Fisher' not in md
 
 
+def test_every_sensing_level_of_hand_suite_is_ordered_and_labelled():
+  """The display order is hand_suite's levels; each has a label saying what it shows,
+  a null control in its real level's words; a level hand_suite does not know keeps
+  its name and sorts last."""
+  assert measures.level_order(['zzz', *reversed(hand_suite.ALL_SENSING_LEVELS)]) == [
+      *hand_suite.ALL_SENSING_LEVELS, 'zzz']
+  for level in hand_suite.ALL_SENSING_LEVELS:
+    label = measures.level_label(level)
+    assert label.startswith(f'{level} (') and label.endswith(')'), label
+    kind = hand_suite.sensing.control(level)
+    assert measures.null_kind(level) == kind
+    if kind is not None:
+      assert label.startswith(f'{level} ({hand_suite.sensing.channel(level)} ')
+  assert measures.level_label('force_null') == 'force_null (force values, no information)'
+  assert measures.level_label('zzz') == 'zzz'
+
+
 def test_null_levels_pair_with_their_real_level_by_name():
   """touch_shift, force_zeros (and any <level>_<null kind>) imitate their prefix."""
   from results import tables  # pylint: disable=g-import-not-at-top
@@ -715,38 +733,38 @@ def _comparison(diff, p_holm, p_rank_holm, p_better, n=50, p=None, p_rank=None,
 def test_study_verdict_needs_the_mean_and_rank_tests_to_agree():
   """Constructed cases of the claims' rule: agreement gives the rule's outcome,
   disagreement 'tests disagree' (never 'confirmed'), too few runs no verdict."""
-  from results import study  # pylint: disable=g-import-not-at-top
-  c1, c4 = study.CLAIMS[0], study.CLAIMS[3]
+  from results import claims  # pylint: disable=g-import-not-at-top
+  c1, c4 = claims.CLAIMS[0], claims.CLAIMS[3]
   agree = _comparison(100.0, 0.001, 0.002, 0.8)
-  assert study.verdict(c1, [agree], agree) == 'confirmed'
-  assert study.verdict(c1, [_comparison(-100.0, 0.001, 0.002, 0.2)], None) == (
+  assert claims.verdict(c1, [agree], agree) == 'confirmed'
+  assert claims.verdict(c1, [_comparison(-100.0, 0.001, 0.002, 0.2)], None) == (
       'contradicted')
-  assert study.verdict(c1, [_comparison(100.0, 0.2, 0.5, 0.55)], None) == 'not confirmed'
+  assert claims.verdict(c1, [_comparison(100.0, 0.2, 0.5, 0.55)], None) == 'not confirmed'
   mean_only = _comparison(100.0, 0.001, 0.4, 0.55)
-  assert study.verdict(c1, [mean_only], mean_only) == 'tests disagree'
+  assert claims.verdict(c1, [mean_only], mean_only) == 'tests disagree'
   rank_only = _comparison(100.0, 0.3, 0.001, 0.7)
-  assert study.verdict(c1, [rank_only], rank_only) == 'tests disagree'
+  assert claims.verdict(c1, [rank_only], rank_only) == 'tests disagree'
   # The reference study's roll_damped C4: Student p = 0.074 (< 0.1), Mann–Whitney 0.48.
   damped = _comparison(130.0, 0.147, 0.476, 0.54, p=0.0737, p_rank=0.476)
-  assert study.verdict(c4, [damped], damped) == 'tests disagree'
+  assert claims.verdict(c4, [damped], damped) == 'tests disagree'
   assert 'Student\'s t meets the claim, Mann–Whitney shows neither' == (
-      study.disagreement(c4, [damped], damped))
+      claims.disagreement(c4, [damped], damped))
   both_near = _comparison(130.0, 0.147, 0.15, 0.6, p=0.07, p_rank=0.08)
-  assert study.verdict(c4, [both_near], both_near) == 'confirmed'
+  assert claims.verdict(c4, [both_near], both_near) == 'confirmed'
   both_sig = _comparison(130.0, 0.01, 0.02, 0.7)
-  assert study.verdict(c4, [both_sig], both_sig) == 'confirmed (and significant)'
+  assert claims.verdict(c4, [both_sig], both_sig) == 'confirmed (and significant)'
   small = _comparison(100.0, 0.001, 0.002, 0.8, n=5)
-  assert study.verdict(c1, [small], small) == (
+  assert claims.verdict(c1, [small], small) == (
       'too few runs (N = 5/5, below 21 per level): no verdict')
   # C2 (touch does not beat none): both tests see force beat none and not touch, and
   # Student's interval of touch − none stays below force's effect.
-  c2 = study.CLAIMS[1]
+  c2 = claims.CLAIMS[1]
   touch = _comparison(10.0, 0.6, 0.7, 0.52, lo=-40.0, hi=60.0)
-  assert study.verdict(c2, [touch], agree) == 'confirmed'
+  assert claims.verdict(c2, [touch], agree) == 'confirmed'
   wide = _comparison(10.0, 0.6, 0.7, 0.52, lo=-40.0, hi=160.0)  # hi above force's 100
-  assert study.verdict(c2, [wide], agree) == 'tests disagree'
+  assert claims.verdict(c2, [wide], agree) == 'tests disagree'
   for c in (mean_only, rank_only, damped):
-    assert not study.verdict(c1, [c], c).startswith('confirmed')
+    assert not claims.verdict(c1, [c], c).startswith('confirmed')
 
 
 def test_sweep_summary_says_when_the_tests_disagree():

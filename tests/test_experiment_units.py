@@ -22,6 +22,10 @@ from agents import ppo
 from experiment import audit
 from experiment import config as config_lib
 from experiment import driver
+from experiment import evaluation
+from experiment import events
+from experiment import faults
+from experiment import grid
 from experiment import layout
 from experiment import manifest
 from experiment import provenance
@@ -72,6 +76,17 @@ def test_plan_reproduces_the_reference_seeds():
       recorded = json.load(f)
     assert (recorded['seed'], recorded['env_seed'], recorded['eval_env_seed']) == (
         spec.seed, spec.env_seed, spec.eval_seed), spec.run_id
+    assert layout.recorded_seeds(recorded) == dict(  # the first format, today's names
+        agent=spec.seed, env=spec.env_seed, eval=spec.eval_seed)
+
+
+def test_recorded_seeds_read_both_formats_and_leave_out_what_is_missing():
+  assert layout.recorded_seeds({'seeds': {'agent': 1, 'env': 2, 'eval': 3}}) == {
+      'agent': 1, 'env': 2, 'eval': 3}
+  assert layout.recorded_seeds({'seed': 1, 'eval_env_seed': 3}) == {'agent': 1, 'eval': 3}
+  assert layout.recorded_seeds({'seeds': {'agent': 1}, 'seed': 9}) == {'agent': 1}
+  assert layout.recorded_seeds({'seeds': 'corrupt', 'seed': 9}) == {}
+  assert layout.recorded_seeds({}) == {}
 
 
 def test_seeds_are_distinct_across_runs_and_conditions():
@@ -144,6 +159,50 @@ def test_bad_task_kwargs_are_one_line_errors(text, words):
     assert word in message, (word, message)
 
 
+def test_a_grid_from_python_stays_structured():
+  axes = grid.axes({'hinge_stiffness': [10.0, 1e1, 0], 'ball_mass': 2.8,
+                    'ball_observables': 'none'}, 'hand')
+  assert axes == (('ball_mass', (2.8,)), ('ball_observables', ('none',)),
+                  ('hinge_stiffness', (10, 0)))
+  assert type(axes[2][1][0]) is int  # canonical: 10.0 is 10
+  # A word stays the word it is; the text 'none' reads as None (both spell 'none').
+  assert grid.axes('ball_observables=none', 'hand') == (('ball_observables', (None,)),)
+  assert grid.points(axes) == [
+      {'ball_mass': 2.8, 'ball_observables': 'none', 'hinge_stiffness': 10},
+      {'ball_mass': 2.8, 'ball_observables': 'none', 'hinge_stiffness': 0}]
+  assert grid.points(()) == [{}]
+  assert grid.text(axes) == 'ball_mass=2.8;ball_observables=none;hinge_stiffness=10,0'
+  cfg = config_lib.make_config(task_kwargs={'hinge_stiffness': [0, 10]}, results_dir='x')
+  assert [kw for _, kw, _ in cfg.conditions()] == [{'hinge_stiffness': 0},
+                                                   {'hinge_stiffness': 10}]
+  for bad, words in (({'ball_mass': 'a/b'}, "Bad --task_kwargs value 'a/b' for ball_mass"),
+                     ({'ball_mass': []}, "sets no value of 'ball_mass'"),
+                     ({'random': 1}, 'may not set'), ({'mass': 1}, 'valid keys: ')):
+    with pytest.raises(config_lib.SweepError, match=words):
+      config_lib.make_config(task_kwargs=bad, results_dir='x')
+
+
+@pytest.mark.parametrize('kwargs, words', [
+    (dict(preset='nope'), "Unknown --preset 'nope'; valid presets: paper, modern."),
+    (dict(launcher='nope'), "Unknown --launcher 'nope'; valid launchers: local, ray."),
+    (dict(domain='nope'), "Unknown --domain 'nope'; valid domains: hand, acrobot"),
+    (dict(tasks='bogus'), 'valid tasks: roll, roll_spring, roll_damped, roll_authors'),
+    (dict(sensing='tactile'), 'valid levels: none, touch, force, touch_null'),
+    (dict(num_runs=0), '--num_runs must be an integer >= 1, got 0.'),
+    (dict(seed=-1), '--seed must be an integer >= 0, got -1.'),
+    (dict(workers=0), '--workers must be an integer >= 1, got 0.'),
+    (dict(eval_episodes=-1), '--eval_episodes must be an integer >= 0, got -1.'),
+    (dict(group_size=0), '--group_size must be an integer >= 1, got 0.'),
+    (dict(total_steps=1.5), '--total_steps must be a positive integer (e.g. 1e5), got 1.5.'),
+    (dict(total_steps=math.inf), '--total_steps must be a positive integer'),
+])
+def test_bad_settings_are_one_line_naming_the_choices(kwargs, words):
+  """make_config is the one check of every setting (the CLI prints its message)."""
+  with pytest.raises(config_lib.SweepError) as info:
+    config_lib.make_config(results_dir='unused', **kwargs)
+  assert words in str(info.value) and '\n' not in str(info.value), str(info.value)
+
+
 def test_suite_domains_take_no_task_kwargs():
   with pytest.raises(config_lib.SweepError, match='valid keys for domain'):
     config_lib.make_config(domain='cartpole', tasks='balance', sensing='none',
@@ -160,6 +219,9 @@ def test_defaults():
   from agents import ppo  # pylint: disable=g-import-not-at-top
   assert cfg.ppo_config == ppo.PPOConfig.paper().to_dict()
   assert config_lib.make_config(preset='modern').ppo_config == ppo.PPOConfig.modern().to_dict()
+  # Fields given override the preset's, the rest are the preset's own.
+  cfg = config_lib.make_config(preset='modern', ppo_config={'normalize_observations': True})
+  assert cfg.ppo_config == dict(ppo.PPOConfig.modern().to_dict(), normalize_observations=True)
 
 
 # ---------------------------------------------------------------------------------------
@@ -281,9 +343,9 @@ def test_reference_made_by_another_learner_is_refused_untouched(reference_copy):
 
 
 def test_reference_identity_reads_format_1(reference_copy):
-  old = layout.read_manifest(reference_copy)
-  assert old['format'] == 1
-  ident = manifest.existing_identity(reference_copy, old)
+  recorded = manifest.read(reference_copy)
+  assert recorded.manifest['format'] == 1
+  ident = recorded.identity
   assert ident['group_size'] == 5 and ident['conditions'] == {
       'roll': {'task': 'roll', 'task_kwargs': {}}}
   with open(os.path.join(REFERENCE, 'roll', 'force', 'run_9', layout.CONFIG)) as f:
@@ -356,6 +418,38 @@ def test_corrupt_or_foreign_manifest_and_stray_dirs_are_refused(tmp_path):
     manifest.check(cfg)
 
 
+def test_the_progress_bar_counts_each_run_up_to_its_plan():
+  seen = []
+  bar = driver.ProgressBar({'a': 10, 'b': 10}, runs=2, on_progress=seen.append)
+  try:
+    bar.count({'a': 4, 'b': 4}, seconds=1.0)
+    bar.count({'a': 10})  # a run retried alone after its group failed: capped
+    assert (seen[-1]['n'], bar.counted) == (14, {'a': 10, 'b': 4})
+    bar.drop('b')  # failed: its uncounted samples leave the total
+    bar.complete('a')
+    assert (seen[-1]['n'], seen[-1]['total']) == (14, 14)
+  finally:
+    bar.close()
+
+
+def test_the_fault_hook_reads_its_variable_and_touches_only_its_runs(monkeypatch):
+  sink = []
+  monkeypatch.delenv(faults.FAULT_ENV_VAR, raising=False)
+  assert faults.inject({'roll/none/1'}, sink.append) == sink.append
+  monkeypatch.setenv(faults.FAULT_ENV_VAR, 'roll/none/1:raise')
+  assert faults.inject({'roll/none/0'}, sink.append) == sink.append
+  emit = faults.inject({'roll/none/0', 'roll/none/1'}, sink.append)
+  emit(events.Progress({'roll/none/0': 5}))
+  with pytest.raises(faults.InjectedFault, match='roll/none/1'):
+    emit(events.Progress({'roll/none/0': 5, 'roll/none/1': 5}))
+  assert sink == [events.Progress({'roll/none/0': 5})]
+  line, repeats = worker.describe_failure(faults.InjectedFault('x'), None)
+  assert not repeats and line.endswith('this may pass on a rerun')
+  monkeypatch.setenv(faults.FAULT_ENV_VAR, 'roll/none/1:explode')
+  with pytest.raises(config_lib.SweepError, match='raise|exit|stall'):
+    faults.inject({'roll/none/1'}, sink.append)
+
+
 # ---------------------------------------------------------------------------------------
 # Provenance.
 
@@ -395,7 +489,8 @@ def test_environment_differences_name_each_package():
 
 ALLOWED_IMPORTS = {'hand_suite': set(), 'agents': set(),
                    'experiment': {'hand_suite', 'agents'},
-                   'results': {'hand_suite', 'agents', 'experiment'}}
+                   'results': {'hand_suite', 'agents', 'experiment'},
+                   'rendering': {'hand_suite', 'agents', 'experiment'}}
 
 
 def test_imports_between_our_packages_run_one_way():
@@ -472,13 +567,13 @@ def test_batched_evaluation_equals_each_run_evaluated_alone():
   agents = ppo.train_batched([Reach(s) for s in range(3)], cfg, 256, [1, 2, 3])
   episodes = [4, 2, 3]  # members also run different numbers of episodes
   envs = [Reach(100 + i) for i in range(3)]
-  events = []
-  rows = worker.evaluate_batched(agents, envs, episodes, 0.01,
-                                 lambda i, n: events.append((i, n)))
+  ends = []
+  rows = evaluation.evaluate_batched(agents, envs, episodes, 0.01,
+                                     lambda i, n: ends.append((i, n)))
   lengths = []
   for i, agent in enumerate(agents):
     solo_env, solo_events = Reach(100 + i), []
-    solo = worker.evaluate(agent, solo_env, episodes[i], 0.01, solo_events.append)
+    solo = evaluation.evaluate(agent, solo_env, episodes[i], 0.01, solo_events.append)
     assert [(r['episode']) for r in rows[i]] == list(range(1, episodes[i] + 1))
     for b, s in zip(rows[i], solo, strict=True):
       assert b['return'] == pytest.approx(s['return'], abs=1e-4)
@@ -488,12 +583,12 @@ def test_batched_evaluation_equals_each_run_evaluated_alone():
     for b, s in zip(envs[i].log, solo_env.log):
       if b[0] == 'step':
         np.testing.assert_allclose(b[1], s[1], rtol=0, atol=1e-4)
-    assert [n for j, n in events if j == i] == solo_events
+    assert [n for j, n in ends if j == i] == solo_events
     lengths += solo_events
   assert len(set(lengths)) > 3  # episodes did end at different steps
   # A group of one is the solo evaluation exactly.
-  one = worker.evaluate_batched(agents[1:2], [Reach(7)], [3], None)[0]
-  alone = worker.evaluate(agents[1], Reach(7), 3, None)
+  one = evaluation.evaluate_batched(agents[1:2], [Reach(7)], [3], None)[0]
+  alone = evaluation.evaluate(agents[1], Reach(7), 3, None)
   assert [(r['episode'], r['return']) for r in one] == [
       (r['episode'], r['return']) for r in alone]
   assert all(math.isnan(r['rotation_rad']) for r in one)
