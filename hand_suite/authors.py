@@ -74,6 +74,7 @@ import numpy as np
 from hand_suite import ball as ball_lib
 from hand_suite import hand as hand_lib
 from hand_suite import sensing as sensing_lib
+from hand_suite import task_kwargs as task_kwargs_lib
 from hand_suite import tasks
 
 # The three files' shared numbers (`Models/hand0_3tendon_ball_rot-v{0,1,2}.xml`, the
@@ -192,19 +193,7 @@ def check_task_kwargs(task_kwargs):
     ValueError: in one line, for an unknown name (naming the valid ones), a bad
       value (naming what is valid), or a combination that cannot be built.
   """
-  unknown = sorted(set(task_kwargs) - set(TASK_KWARGS))
-  if unknown:
-    raise ValueError(f'unknown task_kwargs {unknown} for roll_authors; valid: sensing, '
-                     f'random, {", ".join(TASK_KWARGS)}')
-  for name, value in task_kwargs.items():
-    if name in sensing_lib.SENSOR_OPTIONS:
-      sensing_lib.SensorModel(**{name: value})
-    elif name in sensing_lib.INPUT_OPTIONS:
-      sensing_lib.TactileInput(**{name: value})
-    elif name == 'ball_observables':
-      tasks.ball_observable_names(value)
-    elif not _valid(name, value):
-      raise ValueError(f'{name} must be {_KWARGS[name]}, got {value!r}')
+  task_kwargs_lib.check_each(task_kwargs, TASK_KWARGS, _KWARGS, _valid, ' for roll_authors')
   sensor = sorted(set(task_kwargs) & set(TACTILE_OPTIONS))
   if sensor and not task_kwargs.get('observe_tactile', False):
     raise ValueError(f'{", ".join(sensor)} acts on tactile observations: pass '

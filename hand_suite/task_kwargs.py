@@ -52,17 +52,39 @@ def check_task_kwargs(task_kwargs):
     ValueError: in one line, for an unknown name (naming the valid ones) or
       a bad value (naming what is valid).
   """
-  unknown = sorted(set(task_kwargs) - set(TASK_KWARGS))
+  check_each(task_kwargs, TASK_KWARGS, _KWARGS, _valid)
+
+
+def check_each(task_kwargs, names, described, valid, family=''):
+  """Checks each task keyword argument of a task family on its own.
+
+  The tactile sensor and input options are checked by their own classes and
+  `ball_observables` by `ball_observable_names`; every other name by `valid`.
+
+  Args:
+    task_kwargs: dict of name -> value.
+    names: the family's valid names.
+    described: name -> what is valid, for the message.
+    valid: valid(name, value) -> bool.
+    family: e.g. ' for roll_authors', said after the unknown names.
+
+  Raises:
+    ValueError: in one line, for an unknown name (naming the valid ones) or a bad
+      value (naming what is valid).
+  """
+  unknown = sorted(set(task_kwargs) - set(names))
   if unknown:
-    raise ValueError(f'unknown task_kwargs {unknown}; valid: sensing, random, '
-                     f'{", ".join(TASK_KWARGS)}')
+    raise ValueError(f'unknown task_kwargs {unknown}{family}; valid: sensing, random, '
+                     f'{", ".join(names)}')
   for name, value in task_kwargs.items():
     if name in sensing_lib.SENSOR_OPTIONS:
       sensing_lib.SensorModel(**{name: value})
     elif name in sensing_lib.INPUT_OPTIONS:
       sensing_lib.TactileInput(**{name: value})
-    elif not _valid(name, value):
-      raise ValueError(f'{name} must be {_KWARGS[name]}, got {value!r}')
+    elif name == 'ball_observables':
+      ball_observable_names(value)
+    elif not valid(name, value):
+      raise ValueError(f'{name} must be {described[name]}, got {value!r}')
 
 
 def ball_observable_names(choice):
@@ -86,9 +108,8 @@ def ball_observable_names(choice):
 
 
 def _valid(name, value):
-  """Whether `value` is valid for the task_kwarg `name` of `_KWARGS`."""
-  if name == 'ball_observables':
-    return value is None or (isinstance(value, str) and value in BALL_OBSERVABLES)
+  """Whether `value` is valid for the task_kwarg `name` of `_KWARGS` (not a tactile
+  option nor `ball_observables`: `check_each` checks those)."""
   if name in ('hinge_springdamper', 'hinge_init_noise') and value is None:
     return True
   if name == 'hinge_springdamper':
