@@ -44,6 +44,7 @@ from experiment import config as config_lib
 from experiment import layout
 from experiment import manifest as manifest_lib
 from results import ablate
+from results import bootstrap
 from results import conditions as conditions_lib
 from results import figures
 from results import measures as measures_lib
@@ -51,7 +52,7 @@ from results import report
 from results import tables
 from results import trimming
 
-DEFAULT_RESAMPLES = 10_000
+DEFAULT_RESAMPLES = bootstrap.DEFAULT_RESAMPLES
 CURVE_RESAMPLES = 2_000  # the learning-curve bands use min(n_resamples, this)
 NULL_REPLICATES = 10_000
 TRIM_CHOICES = ('none', 'authors')
