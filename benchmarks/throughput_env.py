@@ -76,19 +76,41 @@ def variant_rows(repeats, chunks):
 def before_environment(rev):
   """The `HandEnvironment` class of git revision `rev`, imported from its source.
 
-  hand_suite/environment.py imports nothing else of ours, so the old class can
-  run the current task code beside the new class, for an interleaved A/B.
+  Its hand_suite/environment.py imports no other module of ours except, from the
+  revision that split it, hand_suite/fast_step.py: that one is imported from the
+  same revision and stands in for ours while the old environment module loads.
+  So the old class runs the current task code beside the new class, for an
+  interleaved A/B.
   """
+  import sys  # pylint: disable=g-import-not-at-top
+  import hand_suite  # pylint: disable=g-import-not-at-top
   sha = subprocess.run(['git', '-C', ROOT, 'rev-parse', '--short', rev], check=True,
                        capture_output=True, text=True).stdout.strip()
-  source = subprocess.run(['git', '-C', ROOT, 'show', f'{sha}:hand_suite/environment.py'],
-                          check=True, capture_output=True, text=True).stdout
-  path = os.path.join(tempfile.mkdtemp(prefix='hand_suite_before_'), 'environment.py')
-  with open(path, 'w', encoding='utf-8') as f:
-    f.write(source)
-  spec = importlib.util.spec_from_file_location(f'hand_suite_environment_{sha}', path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
+  folder = tempfile.mkdtemp(prefix='hand_suite_before_')
+
+  def old_module(name):
+    shown = subprocess.run(['git', '-C', ROOT, 'show', f'{sha}:hand_suite/{name}.py'],
+                           capture_output=True, text=True)
+    if shown.returncode:
+      return None
+    path = os.path.join(folder, f'{name}.py')
+    with open(path, 'w', encoding='utf-8') as f:
+      f.write(shown.stdout)
+    spec = importlib.util.spec_from_file_location(f'hand_suite_{name}_{sha}', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+  fast_step = old_module('fast_step')
+  ours = sys.modules.get('hand_suite.fast_step'), getattr(hand_suite, 'fast_step', None)
+  if fast_step is not None:
+    sys.modules['hand_suite.fast_step'] = hand_suite.fast_step = fast_step
+  try:
+    module = old_module('environment')
+  finally:
+    sys.modules['hand_suite.fast_step'], hand_suite.fast_step = ours
+  if module is None:
+    raise ValueError(f'revision {rev} has no hand_suite/environment.py')
   return module.HandEnvironment, sha
 
 
