@@ -367,19 +367,12 @@ def _define_flags():
   return flags.FLAGS
 
 
-def main(argv):
-  """CLI entry point."""
-  if len(argv) > 1:
-    raise SystemExit(f'video: unexpected arguments {argv[1:]}')
-  from absl import logging  # pylint: disable=g-import-not-at-top
-  logging.set_verbosity(logging.WARNING)  # not dm_control's import-time INFO lines
-  f = _FLAGS
+def main(f):
+  """CLI body: renders the run and prints the files written."""
   try:
     result = render_run(f.run_dir, f.out, f.episodes, f.steps, f.fps, f.width,
                         f.height, f['format'].value, f.seed, f.force_scale,
                         f.fast, progress=True)
-  except ValueError as e:
-    raise SystemExit(f'video: error: {" ".join(str(e).split())}') from None
   except OSError as e:  # disk full, permission
     where = f' {e.filename}' if getattr(e, 'filename', None) else ''
     raise SystemExit(f'video: error: cannot write{where}: {e.strerror or e}') from None
@@ -392,7 +385,5 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  from absl import app  # pylint: disable=g-import-not-at-top
-  _FLAGS = _define_flags()
   from experiment import cli  # pylint: disable=g-import-not-at-top
-  app.run(main, flags_parser=cli.one_line_flags_parser('video: '))
+  cli.run_script('video', _define_flags, main)

@@ -337,17 +337,9 @@ def _define_flags():
   return flags.FLAGS
 
 
-def main(argv):
-  """CLI entry point: progress and the files written, or a one-line error."""
-  if len(argv) > 1:
-    raise SystemExit(f'ablate: error: unexpected arguments {" ".join(argv[1:])}')
-  from absl import logging  # pylint: disable=g-import-not-at-top
-  logging.set_verbosity(logging.WARNING)
-  f = _FLAGS
-  try:
-    out = ablate(f.results_dir, f.episodes, f.overwrite)
-  except ValueError as e:   # AblationError, layout.LayoutError
-    raise SystemExit(f'ablate: error: {" ".join(str(e).split())}') from None
+def main(f):
+  """CLI body: progress and the files written."""
+  out = ablate(f.results_dir, f.episodes, f.overwrite)
   if out['without_policy']:
     sys.stderr.write(f'ablate: {len(out["without_policy"])} tactile run(s) have no '
                      f'{layout.POLICY} and are left out\n')
@@ -358,7 +350,5 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  from absl import app  # pylint: disable=g-import-not-at-top
-  _FLAGS = _define_flags()
   from experiment import cli  # pylint: disable=g-import-not-at-top
-  app.run(main, flags_parser=cli.one_line_flags_parser('ablate: '))
+  cli.run_script('ablate', _define_flags, main)

@@ -315,13 +315,8 @@ def _define_flags():
   return flags.FLAGS
 
 
-def main(argv):
-  """CLI entry point: prints the files written, or a one-line error."""
-  if len(argv) > 1:
-    raise SystemExit(f'analyze: unexpected arguments {argv[1:]}')
-  from absl import logging  # pylint: disable=g-import-not-at-top
-  logging.set_verbosity(logging.WARNING)  # not dm_control's import-time INFO lines
-  f = _FLAGS
+def main(f):
+  """CLI body: prints the files written; refused directories one line each."""
   warnings.simplefilter('always', AnalysisWarning)
   warnings.formatwarning = lambda msg, cat, *a, **k: f'WARNING: {msg}\n'
   try:
@@ -334,8 +329,6 @@ def main(argv):
     raise SystemExit(f'analyze: error: {len(e.lines)} run directories refused (above); '
                      f'{audit.advice()}, or analyse the rest with --skip_refused '
                      '(unplanned directories: --allow_extra)') from None
-  except ValueError as e:
-    raise SystemExit(f'analyze: error: {" ".join(str(e).split())}') from None
   for name, c in summary['conditions'].items():
     print(f'{name}: ' + ', '.join(f'{lv} N={n}' for lv, n in c['n_runs'].items())
           + f', {c["episodes"]} episodes')
@@ -344,7 +337,5 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  from absl import app  # pylint: disable=g-import-not-at-top
-  _FLAGS = _define_flags()
   from experiment import cli  # pylint: disable=g-import-not-at-top
-  app.run(main, flags_parser=cli.one_line_flags_parser('analyze: '))
+  cli.run_script('analyze', _define_flags, main)

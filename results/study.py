@@ -19,7 +19,7 @@ sections and the report's assembly.
 """
 
 import os
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, List, Tuple
 
 import numpy as np
 
@@ -380,27 +380,24 @@ def write_report(reference_dir: str, allow_extra: bool = False) -> str:
   return '\n'.join(lines)
 
 
-def main(argv: Sequence[str]) -> None:
-  """CLI entry point: writes REPORT.md, or exits with a one-line error."""
-  if len(argv) > 1:
-    raise SystemExit(f'study: unexpected arguments {argv[1:]}')
+def _define_flags():
   from absl import flags  # pylint: disable=g-import-not-at-top
-  reference_dir = flags.FLAGS.reference_dir
+  flags.DEFINE_string('reference_dir', os.path.join('results', 'reference'),
+                      'The directory holding the study\'s sweeps.')
+  flags.DEFINE_boolean('allow_extra', False, 'Accept run directories their '
+                       'manifests do not plan (as results.analyze --allow_extra).')
+
+
+def main(f) -> None:
+  """CLI body: writes REPORT.md (LayoutError and AnalysisError are ValueErrors)."""
+  path = os.path.join(f.reference_dir, 'REPORT.md')
   try:
-    text = write_report(reference_dir, flags.FLAGS.allow_extra)
-    path = os.path.join(reference_dir, 'REPORT.md')
-    layout.atomic_write(path, text)
-  except (ValueError, OSError) as e:  # LayoutError and AnalysisError are ValueErrors
+    layout.atomic_write(path, write_report(f.reference_dir, f.allow_extra))
+  except OSError as e:
     raise SystemExit(f'study: error: {" ".join(str(e).split())}') from None
   print(f'wrote {path}')
 
 
 if __name__ == '__main__':
-  from absl import app  # pylint: disable=g-import-not-at-top
-  from absl import flags as absl_flags  # pylint: disable=g-import-not-at-top
   from experiment import cli  # pylint: disable=g-import-not-at-top
-  absl_flags.DEFINE_string('reference_dir', os.path.join('results', 'reference'),
-                           'The directory holding the study\'s sweeps.')
-  absl_flags.DEFINE_boolean('allow_extra', False, 'Accept run directories their '
-                            'manifests do not plan (as results.analyze --allow_extra).')
-  app.run(main, flags_parser=cli.one_line_flags_parser('study: '))
+  cli.run_script('study', _define_flags, main)
