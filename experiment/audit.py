@@ -38,6 +38,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from experiment import layout
+from experiment import provenance
 from experiment.config import SEED_RULE
 from experiment.config import RunSpec
 
@@ -175,6 +176,7 @@ def config_differences(cfg: Mapping[str, Any], spec: RunSpec) -> List[str]:
       ('seeds.env', seeds.get('env', _MISSING), spec.env_seed),
       ('seeds.eval', seeds.get('eval', _MISSING), spec.eval_seed),
       ('seed_rule', rec.get('seed_rule', _MISSING), SEED_RULE),
+      ('numerics', rec.get('numerics', provenance.FIRST_NUMERICS), spec.numerics),
   ]
   if spec.group:
     planned.append(('planned_group', rec.get('planned_group', _MISSING), list(spec.group)))

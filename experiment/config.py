@@ -38,6 +38,7 @@ import hand_suite
 
 from experiment import grid
 from experiment import layout
+from experiment import provenance
 
 LAUNCHERS = ('local', 'ray')
 DEFAULT_TOTAL_STEPS = {'roll': 100_000, 'roll_damped': 100_000, 'roll_authors': 100_000,
@@ -73,6 +74,8 @@ class RunSpec:
     env_seed: random seed of the training env.
     eval_seed: random seed of the evaluation env.
     group: run ids of the group this run is trained in (itself included).
+    numerics: the version of the numbers the run is computed with
+      (`experiment.provenance.NUMERICS`).
   """
   domain: str
   task: str
@@ -88,6 +91,7 @@ class RunSpec:
   env_seed: int
   eval_seed: int
   group: Tuple[str, ...] = ()
+  numerics: int = provenance.FIRST_NUMERICS
 
   @property
   def run_id(self) -> str:
@@ -376,7 +380,8 @@ def plan_runs(config: SweepConfig) -> List[RunSpec]:
             seed=derive_seed(config.seed, condition, level, k),
             env_seed=derive_seed(config.seed, condition, level, k, 'env'),
             eval_seed=derive_seed(config.seed, condition, level, k, 'eval'),
-            group=tuple(ids[start:start + config.group_size])))
+            group=tuple(ids[start:start + config.group_size]),
+            numerics=provenance.NUMERICS))
   return specs
 
 
@@ -416,7 +421,8 @@ def plan_from_identity(identity: Mapping[str, Any]) -> List[RunSpec]:
             seed=derive_seed(identity['seed'], condition, level, k),
             env_seed=derive_seed(identity['seed'], condition, level, k, 'env'),
             eval_seed=derive_seed(identity['seed'], condition, level, k, 'eval'),
-            group=group))
+            group=group,
+            numerics=int(identity.get('numerics', provenance.FIRST_NUMERICS))))
   return specs
 
 

@@ -32,7 +32,8 @@ from experiment.config import SweepError
 from experiment.config import task_dir_name
 
 FORMAT = 2
-FIXED_FIELDS = ('domain', 'preset', 'seed', 'seed_rule', 'eval_episodes', 'group_size')
+FIXED_FIELDS = ('domain', 'preset', 'seed', 'seed_rule', 'eval_episodes', 'group_size',
+                'numerics')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +77,8 @@ def identity(config: SweepConfig) -> Dict[str, Any]:
     num_runs, total_steps and conditions ({condition_dir: {task, task_kwargs}}).
   """
   return dict(
-      domain=config.domain, preset=config.preset, ppo_config=dict(config.ppo_config),
+      domain=config.domain, numerics=provenance.NUMERICS, preset=config.preset,
+      ppo_config=dict(config.ppo_config),
       seed=config.seed, seed_rule=SEED_RULE, eval_episodes=config.eval_episodes,
       group_size=config.group_size, tasks=list(config.tasks),
       sensing=list(config.sensing), num_runs=config.num_runs,
@@ -115,6 +117,7 @@ def existing_identity(results_dir: str, manifest: Mapping[str, Any]) -> Dict[str
       cfg['conditions'] = {task_dir_name(cfg.get('domain'), t): dict(task=t, task_kwargs={})
                            for t in tasks}
     cfg.update(_first_recorded_ppo_config(results_dir))
+  cfg.setdefault('numerics', provenance.FIRST_NUMERICS)
   _check_types(path, manifest, cfg)
   return cfg
 
@@ -138,7 +141,7 @@ def _first_recorded_ppo_config(results_dir: str) -> Dict[str, Any]:
 _INT = (int, 'an integer')
 _STR = (str, 'a string')
 _TYPES = (  # identity field -> (type, what), checked when present
-    ('domain', _STR), ('preset', _STR), ('seed', _INT), ('seed_rule', _STR),
+    ('domain', _STR), ('numerics', _INT), ('preset', _STR), ('seed', _INT), ('seed_rule', _STR),
     ('eval_episodes', _INT), ('group_size', _INT), ('num_runs', _INT),
     ('tasks', (list, 'a list of task names')), ('sensing', (list, 'a list of levels')),
     ('total_steps', (dict, 'a {task: steps} object')),
@@ -203,7 +206,10 @@ def clashes(existing: Mapping[str, Any], new: Mapping[str, Any]) -> List[str]:
   for field in FIXED_FIELDS:
     if existing.get(field, missing) != new[field]:
       out.append(f'{field}: existing {existing.get(field, missing)!r}, '
-                 f'requested {new[field]!r}')
+                 f'requested {new[field]!r}' + (
+                     ' (the runs there were computed by code of another numerics '
+                     'version; resume them with a revision of theirs)'
+                     if field == 'numerics' else ''))
   old_ppo = existing.get('ppo_config')
   if old_ppo is None:
     out.append(f'ppo_config: existing {missing}, requested the {new["preset"]!r} config')

@@ -21,6 +21,17 @@ PACKAGES = (('hand_suite', 'hand_suite'), ('torch', 'torch'), ('mujoco', 'mujoco
             ('absl', 'absl-py'))
 OUR_PACKAGES = ('hand_suite', 'agents', 'experiment')
 
+# The version of the numbers our code computes. Bump it with any change to the
+# learner, the environment or the tasks that alters a run's results, even in the
+# last bit; keep it for a change that leaves every run bit for bit the same (checked
+# on each x86-64 vendor with benchmarks/ab_group.py). Each run's config.json and each
+# results directory's manifest record it: a sweep refuses to add runs to a directory
+# of another version, and the rule for a finished run refuses a run whose version is
+# not its directory's. Runs and manifests written before it was recorded are of
+# `FIRST_NUMERICS`.
+NUMERICS = 1
+FIRST_NUMERICS = 1
+
 # x86-64 micro-architecture levels (the x86-64 psABI), as /proc/cpuinfo flag names.
 _ISA_LEVELS = (
     ('x86-64-v2', ('cx16', 'lahf_lm', 'popcnt', 'pni', 'sse4_1', 'sse4_2', 'ssse3')),

@@ -429,6 +429,7 @@ def finish_run(spec: RunSpec, env, agent, history, train_time: float,
       seed_rule=SEED_RULE, group=list(group), planned_group=list(spec.group),
       control_timestep=float(env.control_timestep()), torch_threads=1,
       cpu=provenance.cpu_info(), versions=provenance.package_versions(),
+      numerics=provenance.NUMERICS, source=provenance.source_digest(),
       host=socket.gethostname(), summary=summary)
   time_limit = getattr(getattr(env, 'task', None), 'time_limit', None)
   if spec.domain == hand_suite.DOMAIN and time_limit is not None:

@@ -402,6 +402,31 @@ def test_manifest_widens_and_refuses_other_experiments(tmp_path):
     assert f.read() == before
 
 
+def test_a_directory_and_its_runs_keep_one_numerics_version(tmp_path, monkeypatch):
+  """The numerics version is part of what defines a directory's experiment (absent, the
+  first), and the rule for a finished run wants its directory's in each config.json."""
+  out = str(tmp_path / 'n')
+  cfg = config_lib.make_config(sensing='none', num_runs=1, total_steps=3000,
+                               results_dir=out)
+  written = manifest.write(cfg, manifest.check(cfg))
+  assert written['config']['numerics'] == provenance.NUMERICS
+  older = dict(written, config={k: v for k, v in written['config'].items()
+                                if k != 'numerics'})
+  layout.atomic_write(os.path.join(out, layout.MANIFEST), layout.json_text(older))
+  assert manifest.read(out).identity['numerics'] == provenance.FIRST_NUMERICS
+  monkeypatch.setattr(provenance, 'NUMERICS', provenance.FIRST_NUMERICS + 1)
+  with pytest.raises(config_lib.SweepError, match='numerics: existing 1, requested 2'):
+    manifest.check(cfg)
+  assert {s.numerics for s in config_lib.plan_runs(cfg)} == {2}
+  # A committed reference run (recorded before the field existed) is of version 1.
+  spec = next(s for s in config_lib.plan_from_identity(manifest.read(REFERENCE).identity)
+              if s.run_id.endswith('/none/0'))
+  run = layout.read_config(spec.run_dir(REFERENCE))
+  assert 'numerics' not in run and audit.config_differences(run, spec) == []
+  assert audit.config_differences(run, dataclasses.replace(spec, numerics=2)) == [
+      "numerics is 1, the experiment's 2"]
+
+
 def test_corrupt_or_foreign_manifest_and_stray_dirs_are_refused(tmp_path):
   out = tmp_path / 'c'
   out.mkdir()
