@@ -343,7 +343,7 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
     if timings and unrecorded:
       timings.append(f'{unrecorded} earlier command{"s" * (unrecorded > 1)} not recorded')
     lines.append(f'| {sweep.what} | `{sweep.preset}` | {samples_text(sweep.samples)} | {done} '
-                 f'({sweep.n_planned}{" per stiffness" if sweep.grid else ""}) | '
+                 f'({sweep.n_planned}{" per condition" if sweep.grid else ""}) | '
                  f'{machine} | {"; ".join(timings) or "not recorded"} |')
   return lines + ['', 'A sweep command\'s wall time and rate are recorded in its '
                   'manifest.json history when it ends; sweeps run before that was '
