@@ -12,6 +12,7 @@ run, `results.analyze.accepted_runs`).
 import dataclasses
 import math
 import os
+import shlex
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -35,11 +36,23 @@ class Sweep:
   samples: int
   preset: str = 'paper'
   n_conditions: int = 1  # planned conditions; more than one: a grid (the continuum)
+  task: str = 'roll'
+  task_kwargs: str = ''  # --task_kwargs in its canonical spelling (`experiment.grid.text`)
 
   @property
   def grid(self) -> bool:
     """A grid of conditions, with no one main condition."""
     return self.n_conditions > 1
+
+  def command(self, reference_dir: str = os.path.join('results', 'reference')) -> str:
+    """The command that makes (and resumes) this sweep under `reference_dir`."""
+    flags = [f'--task={self.task}', f'--sensing={",".join(self.levels)}']
+    if self.task_kwargs:
+      flags.append(f'--task_kwargs={shlex.quote(self.task_kwargs)}')
+    flags += [f'--num_runs={self.n_planned}', f'--total_steps={self.samples}',
+              f'--preset={self.preset}',
+              f'--results_dir={os.path.join(reference_dir, self.directory)}']
+    return 'python run_experiment.py ' + ' '.join(flags)
 
 
 def call_of(p_holm: float, direction: float) -> str:

@@ -38,20 +38,22 @@ _NULLS = hand_suite.sensing.NULL_LEVELS_OF  # {'null': ('touch_null', 'force_nul
 SWEEPS = (
     Sweep('roll_authors_factorial', 'Q1: `roll_authors`, the none level (v0 physics) with '
           'palm_motor live / none / dead × ball_z_damping_ratio 1 / 2.5', ('none',), 21,
-          100_000, n_conditions=6),
+          100_000, n_conditions=6, task='roll_authors',
+          task_kwargs='ball_z_damping_ratio=1,2.5;palm_motor=live,none,dead'),
     Sweep('roll_authors_5e5', 'Q1: `roll_authors` at the authors\' script budget',
-          _LEVELS, 21, 500_000),
+          _LEVELS, 21, 500_000, task='roll_authors'),
     Sweep('roll_hidden_ball', 'Q2: `roll` with the ball hidden (`ball_observables=none`)',
-          _LEVELS + _NULLS['null'], 50, 100_000),
+          _LEVELS + _NULLS['null'], 50, 100_000, task_kwargs='ball_observables=none'),
     Sweep('roll_damped_hidden_ball_5e5', 'Q2: `roll_damped` with the ball hidden, at 5e5',
-          _LEVELS, 21, 500_000),
+          _LEVELS, 21, 500_000, task='roll_damped', task_kwargs='ball_observables=none'),
     Sweep('roll_nulls', 'Q3: `roll` with the shift and zeros nulls',
           _NULLS['shift'] + _NULLS['zeros'], 50, 100_000),
-    Sweep('roll_scaled', f'Q3: `roll` with `tactile_scale={SCALE:g}`', _REAL, 50, 100_000),
+    Sweep('roll_scaled', f'Q3: `roll` with `tactile_scale={SCALE:g}`', _REAL, 50, 100_000,
+          task_kwargs=f'tactile_scale={SCALE:g}'),
     Sweep('roll_retrained', 'Q3: `roll` touch and force retrained with their policies, '
           'for test-time ablation', _REAL, 50, 100_000),
     Sweep('roll_damped_5e5', 'Q4: `roll_damped` at the authors\' script budget',
-          _LEVELS, 30, 500_000),
+          _LEVELS, 30, 500_000, task='roll_damped'),
 )
 
 FACTORS = (('palm_motor', ('live', 'none', 'dead')), ('ball_z_damping_ratio', ('1', '2.5')))

@@ -45,16 +45,18 @@ DESIGN = (
     Sweep('roll', '`roll`, Task 1 as the paper\'s text defines it (free hinge)',
           _LEVELS + _NULLS['null'], 50, 100_000),
     Sweep('roll_damped', '`roll_damped`, Task 1 with the authors\' hinge springdamper '
-          '(0.9 s, ratio 1)', _LEVELS, 50, 100_000),
+          '(0.9 s, ratio 1)', _LEVELS, 50, 100_000, task='roll_damped'),
     Sweep('roll_damped_stiffness', 'continuum: `roll_damped` with the springdamper off and '
           'hinge stiffness 0, 1, 10, 100, 1000 N·m/rad', ('none', 'force'), 10, 100_000,
-          n_conditions=5),
+          n_conditions=5, task='roll_damped',
+          task_kwargs='hinge_springdamper=none;hinge_stiffness=0,1,10,100,1000'),
     Sweep('roll_spring', '`roll_spring`, Task 2 as the paper\'s text defines it '
-          '(30000 N·m/rad)', _LEVELS, 5, 1_000_000),
+          '(30000 N·m/rad)', _LEVELS, 5, 1_000_000, task='roll_spring'),
     Sweep('roll_damped_modern', '`roll_damped` under the `modern` learner preset',
-          ('none', 'force'), 20, 100_000, 'modern'),
+          ('none', 'force'), 20, 100_000, 'modern', task='roll_damped'),
     Sweep('roll_authors', '`roll_authors`, the authors\' published configuration: each '
-          'level its own model file, no level observing touch', _LEVELS, 50, 100_000),
+          'level its own model file, no level observing touch', _LEVELS, 50, 100_000,
+          task='roll_authors'),
 )
 FIRST_ROUND = tuple(sweep.directory for sweep in DESIGN)
 DESIGN += questions.SWEEPS
@@ -347,7 +349,17 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
                  f'{machine} | {"; ".join(timings) or "not recorded"} |')
   return lines + ['', 'A sweep command\'s wall time and rate are recorded in its '
                   'manifest.json history when it ends; sweeps run before that was '
-                  'recorded say "not recorded" (docs/results.md gives their times).', '']
+                  'recorded say "not recorded" (docs/results.md gives their times).', '',
+                  'The sweeps\' commands, in the order above (a sweep resumes where it '
+                  'stopped, so its command also continues it; each directory\'s '
+                  'manifest.json records the commands that ran in it):', '', '```bash',
+                  *(sweep.command() for sweep in DESIGN),
+                  'python -m results.study', '```', '',
+                  'Then `python -m results.analyze --results_dir=<sweep> --trim=authors` '
+                  'for each sweep\'s own report. The test-time ablation (`python -m '
+                  'results.ablate --results_dir=<sweep> --episodes=20`) reads the '
+                  'policies, which are not committed: it runs where the sweep trained, '
+                  'before they are gone.', '']
 
 
 def write_report(reference_dir: str, allow_extra: bool = False) -> str:

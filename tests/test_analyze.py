@@ -784,3 +784,31 @@ def test_sweep_summary_says_when_the_tests_disagree():
   both = dict(pair, p_mannwhitney=0.01, p_mannwhitney_holm=0.01)
   assert 'it is better at 0.05 after Holm by both' in report.verdict('primary', levels,
                                                                      [both])
+
+
+def test_each_committed_sweep_is_what_its_command_in_the_report_makes():
+  """The study's commands (`Sweep.command`) are accepted by their committed directories
+  and plan exactly their conditions, levels and runs: running one adds nothing new."""
+  import shlex  # pylint: disable=g-import-not-at-top
+  from experiment import manifest  # pylint: disable=g-import-not-at-top
+  from results import study  # pylint: disable=g-import-not-at-top
+  names = {'task': 'tasks'}   # run_experiment's flags -> make_config's arguments
+  checked = 0
+  for sweep in study.DESIGN:
+    directory = os.path.join(REPO, 'results', 'reference', sweep.directory)
+    if not os.path.isdir(directory):
+      continue
+    argv = shlex.split(sweep.command(os.path.join(REPO, 'results', 'reference')))
+    assert argv[:2] == ['python', 'run_experiment.py']
+    flags = dict(a[2:].split('=', 1) for a in argv[2:])
+    for key in ('num_runs', 'total_steps'):
+      flags[key] = int(flags[key])
+    cfg = config_lib.make_config(**{names.get(k, k): v for k, v in flags.items()})
+    recorded = manifest.check(cfg)   # raises, naming each field, on another experiment
+    assert recorded is not None, directory
+    have = recorded.identity
+    assert sorted(c for _, _, c in cfg.conditions()) == sorted(have['conditions'])
+    assert sorted(cfg.sensing) == sorted(have['sensing']), directory
+    assert cfg.num_runs == have['num_runs'], directory
+    checked += 1
+  assert checked >= 11   # the committed sweeps of DESIGN
