@@ -18,7 +18,7 @@ def one_line_flags_parser(prefix: str):
     try:
       return flags.FLAGS(argv)
     except flags.Error as e:
-      sys.stderr.write(f'{prefix}error: {" ".join(str(e).split())} (see --helpshort)\n')
+      sys.stderr.write(f'{prefix}error: {one_line(e)} (see --helpshort)\n')
       sys.exit(2)
   return parse
 
