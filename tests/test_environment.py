@@ -31,13 +31,18 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # Composer's defaults as hand_suite uses them (see tasks.make_environment).
 BASE = dict(recompile_mjcf_every_episode=False, strip_singleton_obs_buffer_dim=True)
-LEVELS = getattr(hand_suite, 'ALL_SENSING_LEVELS', hand_suite.SENSING_LEVELS)
+LEVELS = hand_suite.ALL_SENSING_LEVELS
+SLOW = pytest.mark.slow
 # Every task with the study's levels and the first null control; the later
-# controls (the same tactile code on every task) on `roll` only.
+# controls (the same tactile code on every task) on `roll` only. The fast tier
+# runs one case of each task and of each kind of control; the full suite all.
 FULL_EPISODE_COMBOS = [
     (task, level) for _, task in hand_suite.CLEAN_TASKS for level in LEVELS
     if level in ('none', 'touch', 'force', 'touch_null', 'force_null')
     or task == 'roll']
+FAST_FULL_EPISODE_COMBOS = {('roll', 'force'), ('roll_spring', 'touch_null'),
+                            ('roll_damped', 'touch'), ('roll', 'force_shift'),
+                            ('roll', 'touch_zeros')}
 GRASP = np.array([0.3, 0, 0, 0.3, 0, 0, 0.3, 0, 0], dtype=np.float64)
 
 
@@ -101,8 +106,9 @@ def _episode_lengths(steps):
   return lengths
 
 
-@pytest.mark.parametrize('task,sensing', FULL_EPISODE_COMBOS,
-                         ids=[f'{t}-{s}' for t, s in FULL_EPISODE_COMBOS])
+@pytest.mark.parametrize('task,sensing', [
+    c if c in FAST_FULL_EPISODE_COMBOS else pytest.param(*c, marks=SLOW)
+    for c in FULL_EPISODE_COMBOS], ids=[f'{t}-{s}' for t, s in FULL_EPISODE_COMBOS])
 def test_full_episodes_equal_composer_loop(task, sensing):
   fast, slow = _load_pair(task, sensing, seed=7)
   actions = _actions(1, 1100)   # one full episode, a reset, and more
@@ -113,7 +119,8 @@ def test_full_episodes_equal_composer_loop(task, sensing):
   assert _episode_lengths(fast_steps) == [1000]
 
 
-@pytest.mark.parametrize('sensing', LEVELS)
+@pytest.mark.parametrize('sensing', [
+    s if s in ('none', 'force_null') else pytest.param(s, marks=SLOW) for s in LEVELS])
 def test_full_episodes_equal_composer_environment(sensing):
   fast, slow = _pair(lambda: tasks.Roll(sensing=sensing), seed=12)
   actions = _actions(2, 1010)
@@ -144,7 +151,8 @@ def test_observation_options_equal_composer(sensing, kwargs):
   _assert_same(fast, slow, fast_steps, _run(slow, actions))
 
 
-@pytest.mark.parametrize('time_limit,steps', [(0.5, 50), (2.5, 251), (20.0, 1000)])
+@pytest.mark.parametrize('time_limit,steps', [
+    (0.5, 50), (2.5, 251), pytest.param(20.0, 1000, marks=SLOW)])
 def test_time_limit_equals_composer(time_limit, steps):
   # Composer ends the episode when physics.time() >= time_limit after a step,
   # or when the task says so (Roll: 1000 steps). Time accumulates in floating
@@ -281,7 +289,7 @@ def _noisy_roll(sensing, **configure):
   return task
 
 
-@pytest.mark.parametrize('strip', [True, False])
+@pytest.mark.parametrize('strip', [True, pytest.param(False, marks=SLOW)])
 def test_corrupted_observables_on_the_fast_path(strip):
   noise = noises.Additive(distributions.Normal(scale=0.01))
   fast, slow = _pair(lambda: _noisy_roll('force', corruptor=noise), seed=10,
@@ -293,16 +301,23 @@ def test_corrupted_observables_on_the_fast_path(strip):
   _assert_same(fast, slow, fast_steps, _run(slow, actions))
 
 
-@pytest.mark.parametrize('configure', [
-    dict(delay=5),
-    dict(delay=3, buffer_size=2),
-    dict(delay=distributions.UniformInteger(0, 6)),
-    dict(update_interval=2),
-    dict(aggregator='mean', buffer_size=5),
-    dict(delay=10, update_interval=5),
-], ids=['delay', 'delay-buffer', 'delay-variation', 'interval', 'aggregator',
-        'control-steps'])
-@pytest.mark.parametrize('padding', list(composer.ObservationPadding))
+CONFIGURES = {
+    'delay': dict(delay=5),
+    'delay-buffer': dict(delay=3, buffer_size=2),
+    'delay-variation': dict(delay=distributions.UniformInteger(0, 6)),
+    'interval': dict(update_interval=2),
+    'aggregator': dict(aggregator='mean', buffer_size=5),
+    'control-steps': dict(delay=10, update_interval=5),
+}
+
+
+# Every configuration with each padding; the fast tier takes each configuration
+# once, the paddings in turn.
+@pytest.mark.parametrize('configure,padding', [
+    pytest.param(configure, padding, id=f'{padding}-{name}',
+                 marks=() if i % len(composer.ObservationPadding) == j else SLOW)
+    for i, (name, configure) in enumerate(CONFIGURES.items())
+    for j, padding in enumerate(composer.ObservationPadding)])
 def test_delayed_or_buffered_observables_equal_composer(configure, padding):
   fast, slow = _pair(lambda: _noisy_roll('touch', **configure), seed=11,
                      delayed_observation_padding=padding)
@@ -448,8 +463,10 @@ RESEED_CASES = [(level, {}) for level in LEVELS] + [
 ]
 
 
-@pytest.mark.parametrize('sensing,kwargs', RESEED_CASES,
-                         ids=[f'{s}-{"-".join(k) or "ideal"}' for s, k in RESEED_CASES])
+# The fast tier: two ideal levels and every case with options.
+@pytest.mark.parametrize('sensing,kwargs', [
+    c if c[1] or c[0] in ('none', 'touch_shift') else pytest.param(*c, marks=SLOW)
+    for c in RESEED_CASES], ids=[f'{s}-{"-".join(k) or "ideal"}' for s, k in RESEED_CASES])
 def test_reseeded_env_gives_the_episodes_of_a_fresh_build(sensing, kwargs):
   """A used env after reseed(s) == a freshly built env with random=s, bit for bit."""
   def load(seed):

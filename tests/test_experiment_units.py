@@ -255,7 +255,8 @@ def test_reference_runs_count_as_finished(reference_copy):
     ('remove eval.csv', ['incomplete', 'missing eval.csv', 'move it away']),
     ('remove config.json', ['incomplete', 'config.json']),
     ('corrupt config.json', ['corrupt', 'config.json']),
-    ('corrupt episodes.csv', ['corrupt', 'episodes.csv', 'line 3']),
+    ('corrupt episodes.csv', ['corrupt', 'episodes.csv', 'line 3 has']),
+    ('garble episodes.csv', ['corrupt', 'episodes.csv', "line 3, episode='x2'"]),
     ('truncate eval.csv', ['corrupt', 'eval.csv', 'header']),
 ])
 def test_ambiguous_run_dirs_are_refused_never_repaired(reference_copy, damage, words):
@@ -272,7 +273,7 @@ def test_ambiguous_run_dirs_are_refused_never_repaired(reference_copy, damage, w
   else:
     with open(path) as f:
       lines = f.read().splitlines()
-    lines[2] = lines[2].replace(',', ';', 1)
+    lines[2] = (lines[2].replace(',', ';', 1) if action == 'corrupt' else 'x' + lines[2])
     with open(path, 'w') as f:
       f.write('\n'.join(lines) + '\n')
   before = tree_digest(reference_copy)

@@ -22,6 +22,7 @@ from hand_suite import sensing
 FINGERS = ('finger_0', 'finger_1', 'finger_2')
 GRASP = np.array([0.5, 0, 0, 0.5, 0, 0, 0.5, 0, 0])
 STEPS = 300   # control steps per episode in these tests (3 s)
+SLOW = pytest.mark.slow   # the cases the fast tier leaves to the full suite
 
 
 def _load(sensing_level, seed=0, fast_step=True, **task_kwargs):
@@ -68,8 +69,10 @@ def _run(env, episodes, actions=None):
 # Null levels.
 
 
-@pytest.mark.parametrize('task', [t for _, t in hand_suite.CLEAN_TASKS])
-@pytest.mark.parametrize('level', sensing.NULL_LEVELS)
+# The fast tier on `roll`, the full suite on every task.
+@pytest.mark.parametrize('task,level', [
+    pytest.param(task, level, id=f'{level}-{task}', marks=() if task == 'roll' else SLOW)
+    for _, task in hand_suite.CLEAN_TASKS for level in sensing.NULL_LEVELS])
 def test_null_spec_equals_real_spec(task, level):
   null = hand_suite.load('hand', task, task_kwargs={'sensing': level})
   real = hand_suite.load('hand', task, task_kwargs={'sensing': _kind(level)})
@@ -81,7 +84,9 @@ def test_null_spec_equals_real_spec(task, level):
   assert null.action_spec() == real.action_spec()
 
 
-@pytest.mark.parametrize('level', sensing.NULL_LEVELS)
+@pytest.mark.parametrize('level', [
+    level if level in ('touch_null', 'force_shift') else pytest.param(level, marks=SLOW)
+    for level in sensing.NULL_LEVELS])
 def test_null_leaves_the_physics_alone(level):
   """Same seed and actions: the same trajectory as the real level, 3 episodes."""
   actions = np.concatenate([np.tile(GRASP, (150, 1)),
@@ -386,7 +391,7 @@ def test_sensor_model_on_touch_and_seeding():
                             c[0]['obs'] - c[0]['real'])
 
 
-@pytest.mark.parametrize('delay', [0, 2])
+@pytest.mark.parametrize('delay', [pytest.param(0, marks=SLOW), 2])
 def test_all_options_fast_path_equals_composer(delay):
   options = dict(sensor_noise=1.0, sensor_noise_rel=0.05, sensor_bias=0.5,
                  sensor_dropout=0.1, sensor_quantization=0.5,

@@ -27,7 +27,9 @@ def test_installed_pair_is_tested():
   assert environment.untested_pair() == ''
 
 
-@pytest.mark.parametrize('task', [t for _, t in hand_suite.CLEAN_TASKS])
+@pytest.mark.parametrize('task', [  # the fast tier on `roll`
+    t if t == 'roll' else pytest.param(t, marks=pytest.mark.slow)
+    for _, t in hand_suite.CLEAN_TASKS])
 def test_every_task_and_level_loads_and_steps(task):
   for level in hand_suite.ALL_SENSING_LEVELS:
     env = hand_suite.load('hand', task, task_kwargs={'sensing': level, 'random': 0})

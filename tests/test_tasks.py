@@ -29,9 +29,14 @@ from hand_suite import ball as ball_lib
 from hand_suite import hand as hand_lib
 from hand_suite import tasks
 
-COMBOS = [(task, sensing) for _, task in hand_suite.CLEAN_TASKS
+# Every task x level; the fast tier takes every level on `roll` and the study's
+# levels on the other tasks (the full suite runs them all).
+COMBOS = [(task, sensing) if task == 'roll' or sensing in hand_suite.SENSING_LEVELS
+          else pytest.param(task, sensing, marks=pytest.mark.slow)
+          for _, task in hand_suite.CLEAN_TASKS
           for sensing in hand_suite.ALL_SENSING_LEVELS]
-COMBO_IDS = [f'{task}-{sensing}' for task, sensing in COMBOS]
+COMBO_IDS = [f'{task}-{sensing}' for _, task in hand_suite.CLEAN_TASKS
+             for sensing in hand_suite.ALL_SENSING_LEVELS]
 TASK_NAMES = [task for _, task in hand_suite.CLEAN_TASKS]
 
 STEPS_PER_EPISODE = 1000
@@ -325,7 +330,8 @@ def test_initial_state(task, sensing):
 # Sensing levels differ only in their tactile observables.
 
 
-@pytest.mark.parametrize('task', TASK_NAMES)
+@pytest.mark.parametrize('task', [  # the fast tier on `roll`
+    t if t == 'roll' else pytest.param(t, marks=pytest.mark.slow) for t in TASK_NAMES])
 def test_sensing_levels_differ_only_in_tactile_observables(task):
   envs = {s: _cached(task, s)[0] for s in hand_suite.ALL_SENSING_LEVELS}
   ref = envs['none']
