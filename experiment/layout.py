@@ -304,23 +304,28 @@ def _read_csv(path: str, columns) -> Dict[str, np.ndarray]:
   if not rows or not set(columns) <= set(rows[0]):
     raise LayoutError(f'run file {path} is corrupt (header must hold '
                       f'{",".join(columns)}); {fix}')
-  header = rows[0]
-  data = {name: [] for name in header}
-  for line, row in enumerate(rows[1:], start=2):
+  header, body = rows[0], rows[1:]
+  try:
+    if all(len(row) == len(header) for row in body):
+      parsed = [list(map(float, column)) for column in zip(*body)] or [[]] * len(header)
+      return {name: np.asarray(values, np.int64 if name in _INT_COLUMNS else np.float64)
+              for name, values in zip(header, parsed)}
+  except ValueError:
+    pass
+  raise LayoutError(f'run file {path} is corrupt ({_first_bad_field(header, body)}); {fix}')
+
+
+def _first_bad_field(header, body) -> str:
+  """Names the first line of a CSV body that is not all numbers, one per column."""
+  for line, row in enumerate(body, start=2):
     if len(row) != len(header):
-      raise LayoutError(f'run file {path} is corrupt (line {line} has {len(row)} fields, '
-                        f'the header {len(header)}); {fix}')
+      return f'line {line} has {len(row)} fields, the header {len(header)}'
     for name, value in zip(header, row):
       try:
-        data[name].append(float(value))
-      except ValueError as e:
-        raise LayoutError(f'run file {path} is corrupt (line {line}, {name}={value!r}); '
-                          f'{fix}') from e
-  out = {}
-  for name, values in data.items():
-    dtype = np.int64 if name in _INT_COLUMNS else np.float64
-    out[name] = np.asarray(values, dtype=dtype)
-  return out
+        float(value)
+      except ValueError:
+        return f'line {line}, {name}={value!r}'
+  raise AssertionError('every field is a number')
 
 
 def read_episodes(path: str) -> Dict[str, np.ndarray]:
