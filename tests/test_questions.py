@@ -6,6 +6,7 @@ comparisons; the sections on the committed reference sweeps.
 
 import dataclasses
 import os
+import re
 
 import numpy as np
 import pytest
@@ -129,3 +130,16 @@ def test_the_factorial_has_its_six_contrasts(loaded):
   got = questions.factorial(l)
   assert [what for _, what in got] == [w for _, _, w in questions.FACTORIAL_CONTRASTS]
   assert all(c.n_a == c.n_b == l.sweep.n_planned for c, _ in got)
+
+
+def test_the_readmes_answers_quote_the_report():
+  """Each interval in the README's "What the study answers" is one REPORT.md prints."""
+  with open(os.path.join(REPO, 'README.md'), encoding='utf-8') as f:
+    readme = f.read()
+  section = readme[readme.index('## What the study answers'):]
+  section = section[:section.index('\n## ', 1)]
+  with open(os.path.join(REFERENCE, 'REPORT.md'), encoding='utf-8') as f:
+    report = f.read()
+  intervals = re.findall(r'\[-?[\d.e-]+, -?[\d.e-]+\]', section)
+  assert len(intervals) >= 15
+  assert [i for i in intervals if i not in report] == []
