@@ -32,6 +32,7 @@ if 'DISPLAY' not in os.environ:
 # pylint: disable=g-import-not-at-top,wrong-import-position
 import hand_suite
 from agents import config as ppo_config
+from experiment import cli
 from experiment import config as config_lib
 # pylint: enable=g-import-not-at-top,wrong-import-position
 
@@ -121,7 +122,7 @@ def run_analysis(results_dir: str, allow_extra: bool = False) -> int:
       warnings.simplefilter('always')
       summary = analyze.analyze(results_dir, allow_extra=allow_extra)
   except (ValueError, config_lib.SweepError) as e:  # LayoutError, AnalysisError, locked
-    sys.stderr.write(f'analysis: error: {" ".join(str(e).split())} (the runs are kept)\n')
+    sys.stderr.write(f'analysis: error: {cli.one_line(e)} (the runs are kept)\n')
     return 1
   for w in caught:
     sys.stderr.write(f'analysis: warning: {w.message}\n')
@@ -151,7 +152,7 @@ def main(argv):
         workers=_WORKERS.value, launcher=_LAUNCHER.value, ray_address=_RAY_ADDRESS.value,
         group_size=_GROUP_SIZE.value, ppo_config=learner)
   except config_lib.SweepError as e:
-    return _error(' '.join(str(e).split('\n')))
+    return _error(cli.one_line(e))
   recorded = {name: flags.FLAGS[name].value for name in _FLAG_NAMES}
   canonical = grid.text(config.task_kwargs)
   if canonical != ''.join(_TASK_KWARGS.value.split()).strip(';'):
@@ -162,7 +163,7 @@ def main(argv):
   try:
     result = driver.run_sweep(config, flags=recorded, allow_extra=_ALLOW_EXTRA.value)
   except (config_lib.SweepError, layout.LayoutError) as e:
-    return _error(' '.join(str(e).split()))
+    return _error(cli.one_line(e))
   except driver.SweepInterrupted as e:
     sys.stderr.write(
         f'interrupted: workers stopped. {e.kept} finished run(s) are kept ({e.written} '
@@ -196,5 +197,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  from experiment import cli  # pylint: disable=g-import-not-at-top
   app.run(main, flags_parser=cli.one_line_flags_parser(''))

@@ -19,6 +19,7 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Seque
 import hand_suite
 import numpy as np
 
+from experiment import cli
 from experiment import events
 from experiment import faults
 from experiment import layout
@@ -191,7 +192,7 @@ def likely_cause(task_kwargs: Mapping[str, Any], sensors: bool = False) -> str:
 
 
 def _one_line(e: BaseException) -> str:
-  text = ' '.join(str(e).split())
+  text = cli.one_line(e)
   return f'{type(e).__name__}: {text}' if text else type(e).__name__
 
 

@@ -50,6 +50,7 @@ os.environ.setdefault('MUJOCO_GL', 'egl')  # before mujoco / dm_control load
 # pylint: disable=g-import-not-at-top,wrong-import-position
 import numpy as np
 
+from experiment import cli
 from experiment import layout
 from rendering import frames
 from rendering import traces as traces_lib
@@ -132,8 +133,8 @@ def load_agent(run_dir: str, env):
   try:
     return ppo.load(path, env=env)
   except ValueError as e:
-    reason = ' '.join(str(e).split())  # torch's own messages span several lines
-    raise ValueError(f'cannot use the policy of {run_dir}: {reason}') from None
+    # torch's own messages span several lines
+    raise ValueError(f'cannot use the policy of {run_dir}: {cli.one_line(e)}') from None
 
 
 def _scene_option():
@@ -385,5 +386,4 @@ def main(f):
 
 
 if __name__ == '__main__':
-  from experiment import cli  # pylint: disable=g-import-not-at-top
   cli.run_script('video', _define_flags, main)

@@ -23,6 +23,7 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
+from experiment import cli
 from experiment import layout
 import hand_suite
 from results import claims
@@ -406,10 +407,9 @@ def main(f) -> None:
   try:
     layout.atomic_write(path, write_report(f.reference_dir, f.allow_extra))
   except OSError as e:
-    raise SystemExit(f'study: error: {" ".join(str(e).split())}') from None
+    raise SystemExit(f'study: error: {cli.one_line(e)}') from None
   print(f'wrote {path}')
 
 
 if __name__ == '__main__':
-  from experiment import cli  # pylint: disable=g-import-not-at-top
   cli.run_script('study', _define_flags, main)
