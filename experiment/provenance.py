@@ -7,6 +7,7 @@ AVX-512 kernels), so every manifest and config.json records `cpu_info()` and
 differs from the driver's.
 """
 
+import functools
 import hashlib
 import importlib.metadata
 import os
@@ -71,8 +72,14 @@ def lock_digest() -> str:
     return 'none'
 
 
+@functools.lru_cache(maxsize=None)
 def source_digest() -> str:
-  """Returns a sha256 over the Python sources of our packages (path and contents)."""
+  """Returns a sha256 over the Python sources of our packages (path and contents).
+
+  Read once per process, so that a process's runs all record the sources as they were
+  when it first asked (a worker asks as it starts a group, before training), not as
+  an edit made on disk during a long group leaves them.
+  """
   root = repo_root()
   digest = hashlib.sha256()
   for package in OUR_PACKAGES:

@@ -236,6 +236,7 @@ def run_group(specs: Sequence[RunSpec], needed: Sequence[str], emit: Emit) -> No
   import torch  # pylint: disable=g-import-not-at-top
   torch.set_num_threads(1)
   from agents import ppo  # pylint: disable=g-import-not-at-top
+  provenance.source_digest()  # read now, with the code this process runs (cached)
   needed = set(needed)
   emit = faults.inject(needed, emit)  # the tests' HAND_SUITE_TEST_FAULT; else emit itself
   cfg = ppo.PPOConfig.from_dict(json.loads(specs[0].ppo_config))

@@ -498,6 +498,24 @@ def test_cpu_isa_level_matches_proc_cpuinfo():
   assert (reached >= 3) <= ('avx512f' in flags)
 
 
+def test_source_digest_covers_our_sources_and_is_read_once(tmp_path, monkeypatch):
+  """A process's runs record its sources as first read, not a later edit on disk."""
+  for package in provenance.OUR_PACKAGES:
+    shutil.copytree(os.path.join(REPO, package), tmp_path / package,
+                    ignore=shutil.ignore_patterns('__pycache__'))
+  monkeypatch.setattr(provenance, 'repo_root', lambda: str(tmp_path))
+  provenance.source_digest.cache_clear()
+  try:
+    first = provenance.source_digest()
+    with open(tmp_path / 'agents' / 'ppo.py', 'a', encoding='utf-8') as f:
+      f.write('# an edit\n')
+    assert provenance.source_digest() == first
+    provenance.source_digest.cache_clear()
+    assert provenance.source_digest() != first
+  finally:
+    provenance.source_digest.cache_clear()
+
+
 def test_environment_differences_name_each_package():
   here = provenance.environment()
   there = json.loads(json.dumps(here))
