@@ -425,13 +425,34 @@ class _Sweep:
         self.bar.drop(run_id)
 
   def interrupted(self) -> SweepInterrupted:
-    """What an interrupt now keeps and loses."""
+    """What an interrupt now keeps and loses, by what is on disk."""
+    self._count_written()
     unfinished = [r for r, n in self.bar.counted.items()
                   if n and self._resolved.get(r) not in ('finished', 'composition')]
     return SweepInterrupted(kept=len(self._skipped) + len(self.finished),
                             written=len(self.finished),
                             lost_samples=sum(self.bar.counted[r] for r in unfinished),
                             unfinished=len([r for r in unfinished if r in self._needed]))
+
+  def _count_written(self) -> None:
+    """Counts the runs an interrupt caught between their write and its bookkeeping.
+
+    A needed run finished on disk was written by this sweep (one driver per
+    directory), whatever this object had recorded when the interrupt came.
+    """
+    for run_id in self._needed:
+      if run_id in self._resolved:  # finished, or failed (then never written)
+        continue
+      path = self._specs[run_id].run_dir(self._dir)
+      try:
+        if layout.run_status(path) != 'finished':
+          continue
+        steps = layout.read_episodes(path)['steps']
+      except layout.LayoutError:
+        continue
+      self._resolved[run_id] = 'finished'
+      self.finished.append(run_id)
+      self.samples += int(steps[-1]) if steps.size else 0
 
   def close(self, wall_time_s: float, interrupted: bool) -> None:
     """Closes the bar; records how the sweep ended in its manifest, and every failed

@@ -444,6 +444,31 @@ def test_corrupt_or_foreign_manifest_and_stray_dirs_are_refused(tmp_path):
     manifest.check(cfg)
 
 
+def test_an_interrupt_counts_a_run_written_before_its_bookkeeping(tmp_path):
+  """An interrupt can come after a run's files are in place and before the driver
+  records them: what it reports kept and lost, and the manifest's count, are the disk's."""
+  out = str(tmp_path / 'i')
+  cfg = config_lib.make_config(sensing='none', num_runs=2, total_steps=3000,
+                               results_dir=out)
+  plan = driver.preflight(cfg, driver.check_conditions(cfg))
+  manifest.write(cfg, manifest.check(cfg))
+  sweep = driver._Sweep(out, plan, log=lambda line: None, on_progress=None)  # pylint: disable=protected-access
+  written = next(s for s in plan.specs if s.index == 0)
+  layout.write_run(written.run_dir(out), {
+      layout.CONFIG: '{}\n',
+      layout.EPISODES: layout.csv_text(layout.EPISODE_COLUMNS, [dict(
+          episode=1, steps=1000, rotation_rad=0.5, wall_time_s=1.0, **{'return': 50.0})]),
+      layout.EVAL: layout.csv_text(layout.EVAL_COLUMNS, [])})
+  sweep.bar.count({s.run_id: 1000 for s in plan.specs})
+  interrupt = sweep.interrupted()
+  assert (interrupt.kept, interrupt.written, interrupt.unfinished,
+          interrupt.lost_samples) == (1, 1, 1, 1000)
+  sweep.close(1.0, interrupted=True)
+  with open(os.path.join(out, layout.MANIFEST), encoding='utf-8') as f:
+    end = json.load(f)['history'][-1]
+  assert (end['runs_finished'], end['training_samples'], end['interrupted']) == (1, 1000, True)
+
+
 def test_the_progress_bar_counts_each_run_up_to_its_plan():
   seen = []
   bar = driver.ProgressBar({'a': 10, 'b': 10}, runs=2, on_progress=seen.append)
