@@ -396,10 +396,8 @@ class _Sweep:
     except layout.LayoutError as e:
       self._fail(run_id, str(e), repeats=True)
     else:
-      self._resolved[run_id] = 'finished'
-      self.finished.append(run_id)
       s = result.summary
-      self.samples += int(s['train_samples'])
+      self._finished(run_id, s['train_samples'])
       self._log(f'done {run_id}: final return {s["final_return"]:.4g}, mean eval return '
                 f'{s["mean_eval_return"]:.4g}, train {s["train_wall_time_s"]:.1f} s')
       self.bar.complete(run_id)
@@ -447,12 +445,15 @@ class _Sweep:
       try:
         if layout.run_status(path) != 'finished':
           continue
-        steps = layout.read_episodes(path)['steps']
+        summary = layout.read_config(path).get('summary', {})
       except layout.LayoutError:
         continue
-      self._resolved[run_id] = 'finished'
-      self.finished.append(run_id)
-      self.samples += int(steps[-1]) if steps.size else 0
+      self._finished(run_id, summary.get('train_samples', 0))
+
+  def _finished(self, run_id: str, samples: int) -> None:
+    self._resolved[run_id] = 'finished'
+    self.finished.append(run_id)
+    self.samples += int(samples)
 
   def close(self, wall_time_s: float, interrupted: bool) -> None:
     """Closes the bar; records how the sweep ended in its manifest, and every failed

@@ -454,8 +454,8 @@ def test_an_interrupt_counts_a_run_written_before_its_bookkeeping(tmp_path):
   manifest.write(cfg, manifest.check(cfg))
   sweep = driver._Sweep(out, plan, log=lambda line: None, on_progress=None)  # pylint: disable=protected-access
   written = next(s for s in plan.specs if s.index == 0)
-  layout.write_run(written.run_dir(out), {
-      layout.CONFIG: '{}\n',
+  layout.write_run(written.run_dir(out), {  # its config.json records its samples
+      layout.CONFIG: layout.json_text({'summary': {'train_samples': 1000}}),
       layout.EPISODES: layout.csv_text(layout.EPISODE_COLUMNS, [dict(
           episode=1, steps=1000, rotation_rad=0.5, wall_time_s=1.0, **{'return': 50.0})]),
       layout.EVAL: layout.csv_text(layout.EVAL_COLUMNS, [])})
