@@ -307,25 +307,38 @@ def _read_csv(path: str, columns) -> Dict[str, np.ndarray]:
   header, body = rows[0], rows[1:]
   try:
     if all(len(row) == len(header) for row in body):
-      parsed = [list(map(float, column)) for column in zip(*body)] or [[]] * len(header)
-      return {name: np.asarray(values, np.int64 if name in _INT_COLUMNS else np.float64)
-              for name, values in zip(header, parsed)}
+      columns = zip(*body) if body else [()] * len(header)
+      return {name: np.asarray(list(map(_parser(name), column)),
+                               np.int64 if name in _INT_COLUMNS else np.float64)
+              for name, column in zip(header, columns)}
   except ValueError:
     pass
   raise LayoutError(f'run file {path} is corrupt ({_first_bad_field(header, body)}); {fix}')
 
 
+def _integral(text: str) -> float:
+  value = float(text)
+  if not value.is_integer():  # also NaN and inf
+    raise ValueError(f'not an integer: {text!r}')
+  return value
+
+
+def _parser(name: str):
+  """How a run CSV's column is read: an integer for `_INT_COLUMNS`, else a float."""
+  return _integral if name in _INT_COLUMNS else float
+
+
 def _first_bad_field(header, body) -> str:
-  """Names the first line of a CSV body that is not all numbers, one per column."""
+  """Names the first field of a CSV body that `_parser` refuses, or a short line."""
   for line, row in enumerate(body, start=2):
     if len(row) != len(header):
       return f'line {line} has {len(row)} fields, the header {len(header)}'
     for name, value in zip(header, row):
       try:
-        float(value)
+        _parser(name)(value)
       except ValueError:
         return f'line {line}, {name}={value!r}'
-  raise AssertionError('every field is a number')
+  raise AssertionError('_parser refused a field it accepts')
 
 
 def read_episodes(path: str) -> Dict[str, np.ndarray]:

@@ -257,6 +257,7 @@ def test_reference_runs_count_as_finished(reference_copy):
     ('corrupt config.json', ['corrupt', 'config.json']),
     ('corrupt episodes.csv', ['corrupt', 'episodes.csv', 'line 3 has']),
     ('garble episodes.csv', ['corrupt', 'episodes.csv', "line 3, episode='x2'"]),
+    ('unround episodes.csv', ['corrupt', 'episodes.csv', "line 3, episode='nan'"]),
     ('truncate eval.csv', ['corrupt', 'eval.csv', 'header']),
 ])
 def test_ambiguous_run_dirs_are_refused_never_repaired(reference_copy, damage, words):
@@ -273,7 +274,9 @@ def test_ambiguous_run_dirs_are_refused_never_repaired(reference_copy, damage, w
   else:
     with open(path) as f:
       lines = f.read().splitlines()
-    lines[2] = (lines[2].replace(',', ';', 1) if action == 'corrupt' else 'x' + lines[2])
+    first, rest = lines[2].split(',', 1)
+    lines[2] = {'corrupt': f'{first};{rest}', 'garble': f'x{first},{rest}',
+                'unround': f'nan,{rest}'}[action]
     with open(path, 'w') as f:
       f.write('\n'.join(lines) + '\n')
   before = tree_digest(reference_copy)
