@@ -7,8 +7,8 @@ node that trained it. The driver runs `run_experiment.py` from an empty director
 our code reaches the workers only through the runtime env's working_dir. Shown here:
 the per-node probe refuses a node whose installed packages differ; files come back to
 the driver from both nodes; the results equal the local launcher's; killing the
-second node's raylet mid-sweep loses only that node's unfinished run, and a rerun
-completes. docs/experiments.md gives the same commands.
+second node's raylet and its worker mid-sweep loses only that node's unfinished run,
+and a rerun completes. docs/experiments.md gives the same commands.
 
 Every process a node starts stays in the session of its `ray start --block`, which
 the fixture stops (and every process left in that session) even when a test fails.
@@ -289,6 +289,16 @@ def _raylets(node):
           if os.path.basename(_cmdline(pid).split(' ')[0]) == 'raylet']
 
 
+def _training(node):
+  return [pid for pid, _ in node.processes() if _cmdline(pid).startswith('ray::_ray_group')]
+
+
+def _signal_all(node, sig):
+  for pid, _ in node.processes():
+    with contextlib.suppress(ProcessLookupError):
+      os.kill(pid, sig)
+
+
 def test_killing_node_bs_raylet_loses_only_its_unfinished_run(cluster, local_runs,
                                                                tmp_path):
   out = str(tmp_path / 'sweep')
@@ -297,19 +307,27 @@ def test_killing_node_bs_raylet_loses_only_its_unfinished_run(cluster, local_run
   assert len(raylets) == 1, cluster['b'].processes()
   proc = driver(cluster['head'].address, out, *args)
   try:
-    # Wait until node B has written a run and is training another, then kill its raylet.
+    # Once node B has written a run and is training another, freeze the node (SIGSTOP to
+    # each of its processes) so that its run in flight cannot end, let the driver write
+    # what has already come back, then kill B's raylet and the worker that trains the
+    # run. (A worker outlives its raylet by up to a second, long enough to finish and
+    # return one of these tiny runs; the run it trains is "unfinished" only if it dies.)
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
-      written_by_b = NODE_B in hosts(out).values()
-      busy = any(_cmdline(pid).startswith('ray::_ray_group')
-                 for pid, _ in cluster['b'].processes())
-      if written_by_b and busy:
-        break
+      if NODE_B in hosts(out).values() and _training(cluster['b']):
+        _signal_all(cluster['b'], signal.SIGSTOP)
+        time.sleep(1)
+        training = _training(cluster['b'])
+        if training:
+          break
+        _signal_all(cluster['b'], signal.SIGCONT)  # it ended just before the freeze
       time.sleep(0.1)
     else:
       pytest.fail('node B never trained a second run while the sweep ran')
     before = hosts(out)
-    os.kill(raylets[0], signal.SIGKILL)
+    for pid in raylets + training:
+      os.kill(pid, signal.SIGKILL)
+    _signal_all(cluster['b'], signal.SIGCONT)  # the rest of B sees its raylet gone
   finally:
     code, stdout, stderr = finish(proc)
   after = hosts(out)
