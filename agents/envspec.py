@@ -119,6 +119,18 @@ def flatten_observations(observations: Sequence[Any], keys: Sequence[KeyPath],
   return out
 
 
+def step_all(envs: Sequence[dm_env.Environment], actions: Sequence[Any]
+             ) -> List[dm_env.TimeStep]:
+  """``[env.step(a) for env, a in zip(envs, actions)]``; envs of one class that
+  defines ``step_many(envs, actions)`` (as ``HandEnvironment`` does, with the same
+  results) are stepped together by it."""
+  kind = type(envs[0]) if envs else None
+  step_many = getattr(kind, 'step_many', None)
+  if step_many is not None and all(type(env) is kind for env in envs):
+    return step_many(envs, actions)
+  return [env.step(a) for env, a in zip(envs, actions)]
+
+
 def observation_signature(observation_spec) -> List[Tuple[str, List[int]]]:
   """The (name, shape) of each entry of an observation spec, in spec order.
 

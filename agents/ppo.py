@@ -195,7 +195,7 @@ def _rollout(envs: _Envs, net: networks.Net, gens, t_len: int, steps_done: int, 
   def sample(inputs, z):
     return forward(inputs) + act_std * z
 
-  steps, keys = [env.step for env in envs.envs], envs.keys
+  keys = envs.keys
   ep_return, ep_len, cfg = envs.ep_return, envs.ep_len, envs.cfg
   for t in range(t_len):
     b.observations[t], b.inputs[t] = envs.obs, envs.inputs
@@ -205,7 +205,7 @@ def _rollout(envs: _Envs, net: networks.Net, gens, t_len: int, steps_done: int, 
       a, b.noise[t] = sample(b.inputs[t], noise[t]), noise[t]
     b.actions[t] = a
     env_a = networks.to_env_action(a.astype(np.float64), cfg, envs.low, envs.high)
-    timesteps = [step(a_i) for step, a_i in zip(steps, env_a.reshape((n,) + envs.act_shape))]
+    timesteps = envspec.step_all(envs.envs, env_a.reshape((n,) + envs.act_shape))
     envspec.flatten_observations([ts.observation for ts in timesteps], keys, out=following)
     rewards, resets = b.rewards[t], []
     for i, ts in enumerate(timesteps):

@@ -101,6 +101,11 @@ def env_table(rows, r):
       how = f"fast path, observations by Composer's updater ({v['observations']})"
     _row(rows, f'[random] env.step, {name}', f"{v['overhead_us']:+.0f} µs", '',
          '', f'over raw physics; {how}')
+  if 'group_step' in r:
+    g = r['group_step']
+    _row(rows, f"[random] {g['members']} envs by HandEnvironment.step_many, per env",
+         f"{g['step_many_us']:.0f} µs", f"{g['ratio']:.2f}", '',
+         f"against {g['one_by_one_us']:.0f} µs stepped one by one (median chunk ratio)")
 
 
 def table(r):
@@ -249,6 +254,7 @@ def main():
     before, r['before_rev'] = throughput_env.before_environment(args.before)
   r['env'] = throughput_env.env_rows(args.repeats, args.chunks, before)
   r['variants'] = throughput_env.variant_rows(args.repeats, max(2, args.chunks // 2))
+  r['group_step'] = throughput_env.group_step_rows(args.repeats, args.chunks, args.sweep_runs)
   if args.profile:
     throughput_env.profile_env_step()
   r.update(throughput_runs.learner_rows(args.ppo_steps, args.members))

@@ -213,6 +213,36 @@ def env_rows(repeats, chunks, before=None):
   return out
 
 
+def group_step_rows(repeats, chunks, members):
+  """µs per control step per env of `members` envs stepped one by one and by
+  `HandEnvironment.step_many`, in alternating 50-step chunks of the same envs
+  (random activations, the envs reset at their episode ends), this thread's CPU time.
+  """
+  from hand_suite import environment  # pylint: disable=g-import-not-at-top
+  envs = [load(True, seed=seed) for seed in range(members)]
+  rng = np.random.RandomState(3)
+  times = {'one_by_one': [], 'step_many': []}
+  for env in envs:
+    env.reset()
+  for k in range(repeats * chunks):
+    for name in (('one_by_one', 'step_many') if k % 2 else ('step_many', 'one_by_one')):
+      actions = rng.uniform(0, 0.4, size=(CHUNK, members, 9))
+      t = time.thread_time()
+      for a in actions:
+        if name == 'step_many':
+          steps = environment.HandEnvironment.step_many(envs, a)
+        else:
+          steps = [env.step(a_i) for env, a_i in zip(envs, a)]
+        for env, ts in zip(envs, steps):
+          if ts.last():
+            env.reset()
+      times[name].append((time.thread_time() - t) / CHUNK / members * 1e6)
+  out = {f'{name}_us': float(np.median(x)) for name, x in times.items()}
+  out['ratio'] = float(np.median(np.array(times['step_many']) / np.array(times['one_by_one'])))
+  out['members'] = members
+  return out
+
+
 def profile_env_step(steps=2000):
   """Prints where env.step spends its time (cProfile, both states)."""
   env = load(True)

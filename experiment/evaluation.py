@@ -58,6 +58,7 @@ def evaluate_batched(agents, envs, episodes: Sequence[int], rotation_scale: Opti
   Returns:
     N lists of rows, as `evaluate` returns them.
   """
+  from agents import envspec  # pylint: disable=g-import-not-at-top
   from agents import ppo  # pylint: disable=g-import-not-at-top
   n = len(agents)
   if len(envs) != n or len(episodes) != n:
@@ -86,10 +87,9 @@ def evaluate_batched(agents, envs, episodes: Sequence[int], rotation_scale: Opti
     start(i)
   while any(ts is not None for ts in timesteps):
     actions = policy.act([None if ts is None else ts.observation for ts in timesteps])
-    for i, action in enumerate(actions):
-      if action is None:
-        continue
-      timestep = envs[i].step(action)
+    active = [i for i, action in enumerate(actions) if action is not None]
+    stepped = envspec.step_all([envs[i] for i in active], [actions[i] for i in active])
+    for i, timestep in zip(active, stepped):
       totals[i] += float(timestep.reward or 0.0)
       steps[i] += 1
       timesteps[i] = timestep

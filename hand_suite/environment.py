@@ -279,10 +279,43 @@ class HandEnvironment(composer.Environment):
       return self._composer_step(action)
     if plan.updater:
       return self._step_with_updater(plan, action)
+    self._hooks.before_step(self._physics_proxy, action, self._random_state)
+    return self._end_step(plan, plan.advance(self, action))
+
+  @staticmethod
+  def step_many(envs, actions):
+    """`[env.step(a) for env, a in zip(envs, actions)]`, their physics back to back.
+
+    A fast step has three phases: the `before_step` hooks, the physics (one MuJoCo
+    call) and the rest (hooks, observation, reward). Here every env runs each phase
+    before any env starts the next, so MuJoCo's code and tables stay in the CPU's
+    caches from one env's physics to the next: 8-10% less CPU time than stepping 5
+    hand envs one by one (`benchmarks/throughput.py`'s `step_many` row). The envs
+    share no state, so each step returns and leaves what its own `step` would, bit
+    for bit. Unless every env is distinct and on the fast path for this step (no
+    reset pending, no Composer updater), they are stepped one by one.
+
+    If a step raises (an invalid action, a physics error), the envs before it in
+    `envs` have run their `before_step` hooks but not their physics, where one by
+    one they would have stepped: reset them before stepping again.
+    """
+    for env in envs:
+      plan = env._plan  # pylint: disable=protected-access
+      if plan is None or plan.updater or env._reset_next_step:  # pylint: disable=protected-access
+        return [env.step(a) for env, a in zip(envs, actions)]
+    if len({id(env) for env in envs}) < len(envs):
+      return [env.step(a) for env, a in zip(envs, actions)]
+    # pylint: disable=protected-access
+    for env, action in zip(envs, actions):
+      env._hooks.before_step(env._physics_proxy, action, env._random_state)
+    diverged = [env._plan.advance(env, action) for env, action in zip(envs, actions)]
+    return [env._end_step(env._plan, d) for env, d in zip(envs, diverged)]
+    # pylint: enable=protected-access
+
+  def _end_step(self, plan, diverged_at):
+    """A fast step after its physics: `after_step`, observation, reward, the TimeStep."""
     physics, proxy = self._physics, self._physics_proxy
     random_state, task = self._random_state, self._task
-    self._hooks.before_step(proxy, action, random_state)
-    diverged_at = plan.advance(self, action)
     self._hooks.after_step(proxy, random_state)
     if diverged_at is not None and diverged_at < self._n_sub_steps - 1:
       # Composer's updater reads the observables only after the last

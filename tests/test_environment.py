@@ -517,3 +517,59 @@ def test_reseed_refuses_what_it_cannot_reproduce():
   with pytest.raises(ValueError):
     env.reseed(1.5)
   np.testing.assert_array_equal(env.random_state.get_state()[1], state[1])  # unchanged
+
+
+def _group(configs):
+  return [hand_suite.load('hand', 'roll', task_kwargs={'random': seed, 'time_limit': 0.5,
+                                                       **kwargs})
+          for seed, kwargs in configs]
+
+
+@pytest.mark.parametrize('configs', [
+    # Fast-path members (one with a corruptor), through episode ends.
+    [(0, {'sensing': 'force'}), (1, {'sensing': 'touch', 'sensor_noise': 0.1}),
+     (2, {'sensing': 'none'})],
+    # A member on Composer's updater: the group is stepped one by one.
+    [(0, {'sensing': 'force'}), (1, {'sensing': 'touch', 'sensor_delay': 1})],
+], ids=['fast', 'updater'])
+def test_step_many_equals_stepping_one_by_one(configs):
+  together, alone = _group(configs), _group(configs)
+  actions = _actions(0, 130 * len(configs)).reshape(130, len(configs), 9)
+  got, want = [[e.reset() for e in together]], [[e.reset() for e in alone]]
+  for a in actions:
+    got.append(environment.HandEnvironment.step_many(together, list(a)))
+    want.append([env.step(a_i) for env, a_i in zip(alone, a)])
+  assert all(env.fast_step_active for env in together)
+  assert any(ts.last() for step in got for ts in step)  # episode ends were crossed
+  for i in range(len(configs)):
+    assert _bitwise([s[i] for s in got]) == _bitwise([s[i] for s in want]), i
+    for field in ('qpos', 'qvel', 'act', 'ctrl', 'qacc_warmstart'):
+      np.testing.assert_array_equal(getattr(together[i].physics.data, field),
+                                    getattr(alone[i].physics.data, field))
+
+
+def test_step_many_with_one_env_twice_steps_it_twice():
+  (env,), (ref,) = _group([(0, {'sensing': 'force'})]), _group([(0, {'sensing': 'force'})])
+  env.reset(), ref.reset()
+  a = _actions(1, 2)
+  got = environment.HandEnvironment.step_many([env, env], list(a))
+  want = [ref.step(a[0]), ref.step(a[1])]
+  assert _bitwise(got) == _bitwise(want)
+
+
+def test_step_many_logs_a_physics_error_as_step_does(caplog):
+  together = [environment.HandEnvironment(task, random_state=3, **BASE,
+                                          raise_exception_on_physics_error=False)
+              for task in (_diverging_task(), tasks.Roll(sensing='force'))]
+  alone = [environment.HandEnvironment(task, random_state=3, **BASE,
+                                       raise_exception_on_physics_error=False)
+           for task in (_diverging_task(), tasks.Roll(sensing='force'))]
+  got, want = [[e.reset() for e in together]], [[e.reset() for e in alone]]
+  with caplog.at_level(logging.WARNING):
+    for _ in range(8):
+      got.append(environment.HandEnvironment.step_many(together, [np.full(9, 0.1)] * 2))
+      want.append([env.step(np.full(9, 0.1)) for env in alone])
+  assert 'Physics state is invalid' in caplog.text
+  assert any(s[0].last() and s[0].discount == 0.0 for s in got)
+  for i in range(2):
+    assert _bitwise([s[i] for s in got]) == _bitwise([s[i] for s in want]), i
