@@ -284,10 +284,24 @@ def q2_section(loaded: Dict[str, Loaded]) -> List[str]:
     lines.append('The files\' hinge with the ball hidden at 5e5: not run yet.')
   else:
     cond = main_condition(l5)
+    observed = (main_condition(loaded['roll_damped_5e5']) if 'roll_damped_5e5' in loaded
+                else None)
     for k in _REAL:
       c = compare(cond, k, 'none')
-      if c is not None:
-        lines.append(f'- `roll_damped`, ball hidden, 5e5: {c.text()}; {_call_text(c)}.')
+      if c is None:
+        continue
+      lines.append(f'- `roll_damped`, ball hidden, 5e5: {c.text()}; {_call_text(c)}.')
+      if observed is not None and compare(observed, k, 'none') is not None:
+        d = effect_difference(cond, observed, k, 'none')
+        rad = cond.timing.rad_per_s
+        lines.append(f'  Fully observed (Q4): {compare(observed, k, "none").text()}. '
+                     f'Hidden minus observed effect: {signed(rad(d["diff"]))} rad/s '
+                     f'[{tables.fmt(rad(d["lo"]))}, {tables.fmt(rad(d["hi"]))}], '
+                     f'p = {tables.fmt_p(d["p"])} (Welch contrast).')
+    if not any(f'{k}_null' in cond.runs for k in _REAL):
+      lines.append('- This sweep has no null levels: it shows whether the readings help '
+                   'where the rolling must be sustained, not whether their information '
+                   'or their extra inputs do.')
   return lines + ['']
 
 
