@@ -99,30 +99,55 @@ def sweep_row(workers, runs, steps, eval_episodes):
 
 
 class _Recorder:
-  """Wraps `HandEnvironment.step`: every `every`-th step of each env, the state
-  (`mjSTATE_INTEGRATION`) before the step and the control the step applied."""
+  """Wraps `HandEnvironment.step` and `step_many`: every `every`-th step of each env,
+  the state (`mjSTATE_INTEGRATION`) before the step and the control the step applied."""
 
-  def __init__(self, step, every):
-    self.step, self.every = step, every
+  def __init__(self, step, step_many, every):
+    self.step, self.many, self.every = step, step_many, every
     self.counts, self.states, self.ctrls, self.model, self.n_sub = {}, [], [], None, None
+    self.inside_many = False  # `step_many` stepping envs one by one: counted already
 
   def __call__(self, env, action):
+    if self.inside_many:
+      return self.step(env, action)
+    state = self._before(env)
+    timestep = self.step(env, action)
+    self._after(env, state)
+    return timestep
+
+  def step_many(self, envs, actions):
+    states = [self._before(env) for env in envs]
+    self.inside_many = True
+    try:
+      timesteps = self.many(envs, actions)
+    finally:
+      self.inside_many = False
+    for env, state in zip(envs, states):
+      self._after(env, state)
+    return timesteps
+
+  def _before(self, env):
+    """The state before this step of `env` if it is one to record, else None."""
     import mujoco  # pylint: disable=g-import-not-at-top
     k = self.counts.get(id(env), 0)
     self.counts[id(env)] = k + 1
     if k % self.every:
-      return self.step(env, action)
+      return None
     physics = env.physics
     model, data = physics.model.ptr, physics.data.ptr
     state = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION))
     mujoco.mj_getState(model, data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-    timestep = self.step(env, action)
+    return state
+
+  def _after(self, env, state):
+    if state is None:
+      return
+    physics = env.physics
     self.states.append(state)
-    self.ctrls.append(data.ctrl.copy())
+    self.ctrls.append(physics.data.ptr.ctrl.copy())
     if self.model is None:  # one model for all: every env compiles the same MJCF
-      self.model = model
-      self.n_sub = int(round(env.control_timestep() / model.opt.timestep))
-    return timestep
+      self.model = physics.model.ptr
+      self.n_sub = int(round(env.control_timestep() / self.model.opt.timestep))
 
 
 def group_row(runs, steps, eval_episodes):
@@ -151,8 +176,8 @@ def group_row(runs, steps, eval_episodes):
   spent = [0.0, 0]
   names = ('mj_step', 'mj_step1', 'mj_step2')
   originals = {n: getattr(mujoco, n) for n in names}
-  step = environment.HandEnvironment.step
-  recorder = _Recorder(step, RECORD_EVERY)
+  step, step_many = environment.HandEnvironment.step, environment.HandEnvironment.step_many
+  recorder = _Recorder(step, step_many, RECORD_EVERY)
 
   def timed(fn):
     def call(*a):
@@ -167,11 +192,13 @@ def group_row(runs, steps, eval_episodes):
     for n in names:
       setattr(mujoco, n, timed(originals[n]))
     environment.HandEnvironment.step = lambda env, action: recorder(env, action)
+    environment.HandEnvironment.step_many = staticmethod(recorder.step_many)
     cpu = time.process_time()
     worker.run_group(specs, [s.run_id for s in specs], events.append)
     cpu = time.process_time() - cpu
   finally:
     environment.HandEnvironment.step = step
+    environment.HandEnvironment.step_many = staticmethod(step_many)
     for n in names:
       setattr(mujoco, n, originals[n])
     shutil.rmtree(out_dir, ignore_errors=True)

@@ -293,10 +293,11 @@ def _training(node):
   return [pid for pid, _ in node.processes() if _cmdline(pid).startswith('ray::_ray_group')]
 
 
-def _signal_all(node, sig):
-  for pid, _ in node.processes():
-    with contextlib.suppress(ProcessLookupError):
-      os.kill(pid, sig)
+def _signal(processes, sig):
+  for process in processes:
+    if reaper.alive(process):
+      with contextlib.suppress(ProcessLookupError):
+        os.kill(process[0], sig)
 
 
 def test_killing_node_bs_raylet_loses_only_its_unfinished_run(cluster, local_runs,
@@ -315,19 +316,22 @@ def test_killing_node_bs_raylet_loses_only_its_unfinished_run(cluster, local_run
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None:
       if NODE_B in hosts(out).values() and _training(cluster['b']):
-        _signal_all(cluster['b'], signal.SIGSTOP)
+        # The list is taken while the raylet lives: its agents leave the node's session
+        # tree once it dies, and must still be continued.
+        frozen = cluster['b'].processes()
+        _signal(frozen, signal.SIGSTOP)
         time.sleep(1)
         training = _training(cluster['b'])
         if training:
           break
-        _signal_all(cluster['b'], signal.SIGCONT)  # it ended just before the freeze
+        _signal(frozen, signal.SIGCONT)  # it ended just before the freeze
       time.sleep(0.1)
     else:
       pytest.fail('node B never trained a second run while the sweep ran')
     before = hosts(out)
     for pid in raylets + training:
       os.kill(pid, signal.SIGKILL)
-    _signal_all(cluster['b'], signal.SIGCONT)  # the rest of B sees its raylet gone
+    _signal(frozen, signal.SIGCONT)  # the rest of B sees its raylet gone and exits
   finally:
     code, stdout, stderr = finish(proc)
   after = hosts(out)
