@@ -295,22 +295,17 @@ class HandEnvironment(composer.Environment):
     for bit. Unless every env is distinct and on the fast path for this step (no
     reset pending, no Composer updater), they are stepped one by one.
 
-    If a step raises (an invalid action, a physics error), the envs before it in
-    `envs` have run their `before_step` hooks but not their physics, where one by
-    one they would have stepped: reset them before stepping again.
+    If one env's step raises (an invalid action, a physics error), the others are left
+    part-way through theirs: reset them before stepping again.
     """
-    for env in envs:
-      plan = env._plan  # pylint: disable=protected-access
-      if plan is None or plan.updater or env._reset_next_step:  # pylint: disable=protected-access
-        return [env.step(a) for env, a in zip(envs, actions)]
-    if len({id(env) for env in envs}) < len(envs):
-      return [env.step(a) for env, a in zip(envs, actions)]
     # pylint: disable=protected-access
+    if (len({id(env) for env in envs}) < len(envs) or any(
+        env._plan is None or env._plan.updater or env._reset_next_step for env in envs)):
+      return [env.step(a) for env, a in zip(envs, actions)]
     for env, action in zip(envs, actions):
       env._hooks.before_step(env._physics_proxy, action, env._random_state)
     diverged = [env._plan.advance(env, action) for env, action in zip(envs, actions)]
     return [env._end_step(env._plan, d) for env, d in zip(envs, diverged)]
-    # pylint: enable=protected-access
 
   def _end_step(self, plan, diverged_at):
     """A fast step after its physics: `after_step`, observation, reward, the TimeStep."""
