@@ -280,7 +280,7 @@ class HandEnvironment(composer.Environment):
     if plan.updater:
       return self._step_with_updater(plan, action)
     self._hooks.before_step(self._physics_proxy, action, self._random_state)
-    return self._end_step(plan, plan.advance(self, action))
+    return self._end_step(plan.advance(self, action))
 
   @staticmethod
   def step_many(envs, actions):
@@ -299,17 +299,22 @@ class HandEnvironment(composer.Environment):
     part-way through theirs: reset them before stepping again.
     """
     # pylint: disable=protected-access
-    if (len({id(env) for env in envs}) < len(envs) or any(
-        env._plan is None or env._plan.updater or env._reset_next_step for env in envs)):
+    together = len(set(map(id, envs))) == len(envs)
+    for env in envs if together else ():  # a plain loop: this runs at every group step
+      plan = env._plan
+      if plan is None or plan.updater or env._reset_next_step:
+        together = False
+        break
+    if not together:
       return [env.step(a) for env, a in zip(envs, actions)]
     for env, action in zip(envs, actions):
       env._hooks.before_step(env._physics_proxy, action, env._random_state)
     diverged = [env._plan.advance(env, action) for env, action in zip(envs, actions)]
-    return [env._end_step(env._plan, d) for env, d in zip(envs, diverged)]
+    return [env._end_step(d) for env, d in zip(envs, diverged)]
 
-  def _end_step(self, plan, diverged_at):
+  def _end_step(self, diverged_at):
     """A fast step after its physics: `after_step`, observation, reward, the TimeStep."""
-    physics, proxy = self._physics, self._physics_proxy
+    plan, physics, proxy = self._plan, self._physics, self._physics_proxy
     random_state, task = self._random_state, self._task
     self._hooks.after_step(proxy, random_state)
     if diverged_at is not None and diverged_at < self._n_sub_steps - 1:
