@@ -242,6 +242,18 @@ def _ablation_text(ablation: Dict[str, dict]) -> str:
       for k, v in ablation.items() if k in ('real - zeros', 'real - null', 'real - shift'))
 
 
+def _observed_line(hidden, observed, k: str, label: str) -> List[str]:
+  """The same level's effect with the ball observed, and hidden minus observed."""
+  seen = compare(observed, k, 'none') if observed is not None else None
+  if seen is None:
+    return []
+  d = effect_difference(hidden, observed, k, 'none')
+  rad = hidden.timing.rad_per_s
+  return [f'  {label}: {seen.text()}. Hidden minus observed effect: '
+          f'{signed(rad(d["diff"]))} rad/s [{tables.fmt(rad(d["lo"]))}, '
+          f'{tables.fmt(rad(d["hi"]))}], p = {tables.fmt_p(d["p"])} (Welch contrast).']
+
+
 def q2_section(loaded: Dict[str, Loaded]) -> List[str]:
   lines = ['### Q2. Does touch help when it carries information the policy lacks?', '',
            RULES['Q2'], '']
@@ -270,14 +282,7 @@ def q2_section(loaded: Dict[str, Loaded]) -> List[str]:
     lines.append(f'- **{k}**, ball hidden: {vs_none.text()} ({_call_text(vs_none)}); '
                  f'{vs_null.text()} ({_call_text(vs_null)}); {_ablation_text(abl)}. '
                  f'**{answer}.**')
-    if full is not None and compare(full, k, 'none') is not None:
-      f_none = compare(full, k, 'none')
-      d = effect_difference(hidden, full, k, 'none')
-      rad = hidden.timing.rad_per_s
-      lines.append(f'  Fully observed `roll`: {f_none.text()}. Hidden minus observed '
-                   f'effect: {signed(rad(d["diff"]))} rad/s [{tables.fmt(rad(d["lo"]))}, '
-                   f'{tables.fmt(rad(d["hi"]))}], p = {tables.fmt_p(d["p"])} (Welch '
-                   'contrast).')
+    lines += _observed_line(hidden, full, k, 'Fully observed `roll`')
   lines.append('')
   l5 = loaded.get('roll_damped_hidden_ball_5e5')
   if l5 is None:
@@ -291,13 +296,7 @@ def q2_section(loaded: Dict[str, Loaded]) -> List[str]:
       if c is None:
         continue
       lines.append(f'- `roll_damped`, ball hidden, 5e5: {c.text()}; {_call_text(c)}.')
-      if observed is not None and compare(observed, k, 'none') is not None:
-        d = effect_difference(cond, observed, k, 'none')
-        rad = cond.timing.rad_per_s
-        lines.append(f'  Fully observed (Q4): {compare(observed, k, "none").text()}. '
-                     f'Hidden minus observed effect: {signed(rad(d["diff"]))} rad/s '
-                     f'[{tables.fmt(rad(d["lo"]))}, {tables.fmt(rad(d["hi"]))}], '
-                     f'p = {tables.fmt_p(d["p"])} (Welch contrast).')
+      lines += _observed_line(cond, observed, k, 'Fully observed (Q4)')
     if not any(f'{k}_null' in cond.runs for k in _REAL):
       lines.append('- This sweep has no null levels: it shows whether the readings help '
                    'where the rolling must be sustained, not whether their information '
