@@ -154,30 +154,33 @@ def value(x: torch.Tensor, vf_layers) -> torch.Tensor:
 
 
 class PolicyForward:
-  """Mean actions of N members for one input each, into buffers allocated once.
+  """Mean actions of N members for one input each, in numpy, into buffers allocated once.
 
-  The same ``baddbmm`` and ``tanh`` kernels on the same shapes as ``policy_mean``
-  on an (N, 1, D) input, so the same numbers, without the per-call allocations.
-  Acting only: no autograd. Holds the layers it was given (views follow updates).
+  Acting only (no autograd): numpy's ``matmul`` on views of the layers (which follow
+  the optimiser's in-place updates), 12 µs a call for 5 members against 23 µs for
+  torch's ``baddbmm`` on the same buffers, and less code run between the members'
+  physics steps. Not ``policy_mean``'s numbers bit for bit (another matrix kernel;
+  they agree to float32 rounding); each member's mean depends on its own row alone
+  (one product per member), so on the same machine a member acts the same in any
+  group.
   """
 
   def __init__(self, pi_layers, n: int, obs_dim: int, act_dim: int):
-    self.layers = pi_layers
-    self.x = torch.zeros(n, 1, obs_dim)
-    self.x_np = self.x.numpy()[:, 0]
-    self.h = [torch.empty(n, 1, w.shape[2]) for w, _ in pi_layers]
-    self.mean = self.h[-1].numpy()[:, 0, :act_dim]
+    self.layers = [(w.detach().numpy(), b.detach().numpy()) for w, b in pi_layers]
+    self.x = np.zeros((n, 1, obs_dim), np.float32)
+    self.h = [np.empty((n, 1, w.shape[2]), np.float32) for w, _ in self.layers]
+    self.mean = self.h[-1][:, 0, :act_dim]
 
   def __call__(self, inputs: np.ndarray) -> np.ndarray:
     """inputs (N, D) float32 -> mean actions (N, A), a view overwritten by the next call."""
-    np.copyto(self.x_np, inputs)
+    self.x[:, 0] = inputs
     x, last = self.x, len(self.h) - 1
-    with torch.no_grad():
-      for j, ((w, b), h) in enumerate(zip(self.layers, self.h)):
-        torch.baddbmm(b, x, w, out=h)
-        if j < last:
-          torch.tanh(h, out=h)
-        x = h
+    for j, ((w, b), h) in enumerate(zip(self.layers, self.h)):
+      np.matmul(x, w, out=h)
+      h += b
+      if j < last:
+        np.tanh(h, out=h)
+      x = h
     return self.mean
 
 

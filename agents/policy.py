@@ -81,14 +81,14 @@ class Agent:
     self._buf = np.zeros((1, obs_dim), np.float32)
     self._pi_layers = self._params.layers('pi')
     self._vf_layers = self._params.layers('vf')
+    self._forward = networks.PolicyForward(self._pi_layers, 1, obs_dim, act_dim)
 
-  def _observe(self, observation) -> torch.Tensor:
-    """The network input for one observation as a (1, 1, D) tensor."""
+  def _input(self, observation) -> np.ndarray:
+    """The network input for one observation, (1, D) float32."""
     envspec.flatten_observation(observation, self.observation_keys, out=self._buf[0])
     if not np.isfinite(self._buf).all():
       raise ValueError(_nonfinite_message(observation, self.observation_keys))
-    x = self._buf if self._normalizer is None else self._normalizer.normalize(self._buf)
-    return torch.from_numpy(x.copy())[None]
+    return self._buf if self._normalizer is None else self._normalizer.normalize(self._buf)
 
   def act(self, observation, deterministic: bool = False) -> np.ndarray:
     """Chooses an action for one observation.
@@ -105,20 +105,18 @@ class Agent:
       ValueError: the observation holds NaN, inf or a value beyond float32 (the
         message names the keys), as ``env.step`` refuses such actions.
     """
-    with torch.inference_mode():
-      a = networks.policy_mean(self._observe(observation), self._pi_layers,
-                               self._layout.act_dim)[0, 0]
-      if not deterministic:
-        a = a + torch.exp(self._params.t['log_std'][0]) * torch.randn(
-            a.shape, generator=self.generator)
-      a = a.numpy().astype(np.float64)
-    return networks.to_env_action(a, self.config, self._low,
+    a = self._forward(self._input(observation))[0]  # as BatchedPolicy's forward
+    if not deterministic:
+      a = a + np.exp(self._params.t['log_std'][0].numpy()) * torch.randn(
+          a.shape, generator=self.generator).numpy()
+    return networks.to_env_action(a.astype(np.float64), self.config, self._low,
                                   self._high).reshape(self._act_shape)
 
   def value(self, observation) -> float:
     """The value estimate V(observation)."""
     with torch.inference_mode():
-      return float(networks.value(self._observe(observation), self._vf_layers)[0, 0])
+      x = torch.from_numpy(self._input(observation).copy())[None]
+      return float(networks.value(x, self._vf_layers)[0, 0])
 
   def check_env(self, env) -> None:
     """Raises ValueError naming what differs if ``env``'s specs differ from training."""

@@ -29,8 +29,8 @@ OUR_PACKAGES = ('hand_suite', 'agents', 'experiment')
 # results directory's manifest record it: a sweep refuses to add runs to a directory
 # of another version, and the rule for a finished run refuses a run whose version is
 # not its directory's. Runs and manifests written before it was recorded are of
-# `FIRST_NUMERICS`.
-NUMERICS = 1
+# `FIRST_NUMERICS`. Version 2: the acting forward in numpy (`agents.networks.PolicyForward`).
+NUMERICS = 2
 FIRST_NUMERICS = 1
 
 # x86-64 micro-architecture levels (the x86-64 psABI), as /proc/cpuinfo flag names.
