@@ -8,6 +8,9 @@ Q3  What carries the null effect on the fully observed `roll`: the input dimensi
 Q4  The files' hinge at the budget of the authors' scripts, with the fraction of runs
     that learn as the primary comparison.
 
+Beside them, the check that a new numerics version of the code (`NUMERICS`) learns as
+the reference runs did: `roll` none and force retrained by the new code.
+
 The sweeps planned at 20 runs per level run 21: no comparison is called below 21 runs
 per level (`tables.MIN_RUNS`, where Student's t holds its nominal level on this study's
 bimodal outcome).
@@ -54,7 +57,10 @@ SWEEPS = (
           'for test-time ablation', _REAL, 50, 100_000),
     Sweep('roll_damped_5e5', 'Q4: `roll_damped` at the authors\' script budget',
           _LEVELS, 30, 500_000, task='roll_damped'),
+    Sweep('roll_numerics2', 'numerics 2 (the acting forward in numpy): `roll` none and '
+          'force, the seeds of the reference runs 0–20', ('none', 'force'), 21, 100_000),
 )
+NUMERICS_CHECKS = (('roll_numerics2', 2, 'roll'),)  # (sweep, its numerics, reference sweep)
 
 FACTORS = (('palm_motor', ('live', 'none', 'dead')), ('ball_z_damping_ratio', ('1', '2.5')))
 # Factorial contrasts: (a cell, b cell, what a - b isolates); a cell is (motor, ratio).
@@ -394,7 +400,48 @@ def q4_section(loaded: Dict[str, Loaded]) -> List[str]:
   return lines + ['']
 
 
+# ------------------------------------------------------------------------- numerics
+
+
+def numerics_section(loaded: Dict[str, Loaded]) -> List[str]:
+  """Each numerics version's retrained runs against the reference runs of its seeds."""
+  lines = ['### Numerics versions', '',
+           'A change to the code that alters results by rounding gets a new numerics '
+           'version; its runs are then compared with the reference runs of the same seeds '
+           '(independent samples: the trajectories part within an episode; where the sweeps '
+           'table names two machines, the CPUs\' rounding differs too). It learns as '
+           'the reference did if no difference is called, by Student\'s t and '
+           'Mann–Whitney at p < 0.05 (Holm across the levels); the interval says how large '
+           'a difference the sample could miss.', '',
+           '| version | level | new − reference, rad/s [95% CI (Student)] | Student p '
+           '(Holm) | Mann–Whitney p (Holm) | N | call |', '|---|---|---:|---:|---:|---:|---|']
+  for directory, version, against in NUMERICS_CHECKS:
+    new, ref = loaded.get(directory), loaded.get(against)
+    if new is None or ref is None:
+      lines.append(f'| {version} | not run yet | | | | | |')
+      continue
+    cond_new, cond_ref = main_condition(new), main_condition(ref)
+    comps = []
+    for k in new.sweep.levels:
+      names = set(cond_new.run_names[k])
+      x = cond_new.values[MEASURE][k]
+      y = np.array([v for v, n in zip(cond_ref.values[MEASURE][k], cond_ref.run_names[k])
+                    if n in names])
+      comps.append(compare_samples(x, y, cond_new.timing, k, k))
+    holm(comps)
+    for c in comps:
+      call = ('too few runs' if c.too_small else
+              {'+': 'new higher', '−': 'new lower', '0': 'no difference called',
+               '?': 'tests disagree'}[c.call()])
+      lines.append(f'| {version} | {c.a} | {signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
+                   f'{tables.fmt(c.hi_rad_s)}] | {tables.fmt_p(c.p)} '
+                   f'({tables.fmt_p(c.p_holm)}) | {tables.fmt_p(c.p_rank)} '
+                   f'({tables.fmt_p(c.p_rank_holm)}) | {c.n_a}/{c.n_b} | {call} |')
+  return lines + ['', '21 runs per level is a small sample: it rules out only differences '
+                  'as large as its interval.', '']
+
+
 def sections(loaded: Dict[str, Loaded]) -> List[str]:
   """The second round's sections of the study's REPORT.md."""
   return (['## The second round', ''] + q1_section(loaded) + q2_section(loaded)
-          + q3_section(loaded) + q4_section(loaded))
+          + q3_section(loaded) + q4_section(loaded) + numerics_section(loaded))

@@ -18,6 +18,7 @@ from results import measures
 from results import questions
 from results import stats
 from results import study
+from results import tables
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REFERENCE = os.path.join(REPO, 'results', 'reference')
@@ -119,6 +120,26 @@ def test_the_second_round_sections_state_their_rules_and_what_is_not_run(loaded)
     assert f'### {key}.' in text and rule in text
   for directory in {s.directory for s in questions.SWEEPS} - set(loaded):
     assert directory in text or 'not run yet' in text.lower()
+
+
+def test_the_numerics_check_compares_the_new_runs_with_the_reference_runs_of_their_seeds(
+    loaded):
+  if 'roll_numerics2' not in loaded:
+    pytest.skip('the numerics-2 runs are not committed')
+  new = comparisons.main_condition(loaded['roll_numerics2'])
+  ref = comparisons.main_condition(loaded['roll'])
+  rows = [line for line in questions.numerics_section(loaded) if line.startswith('| 2 |')]
+  assert [row.split(' | ')[1] for row in rows] == ['none', 'force']
+  for row, k in zip(rows, ('none', 'force')):
+    names = new.run_names[k]
+    assert sorted(names) == sorted(f'run_{i}' for i in range(21))
+    by_name = dict(zip(ref.run_names[k], ref.values[comparisons.MEASURE][k]))
+    y = [by_name[n] for n in names]
+    x = new.values[comparisons.MEASURE][k]
+    p = scipy_stats.ttest_ind(x, y).pvalue
+    p_rank = scipy_stats.mannwhitneyu(x, y, alternative='two-sided').pvalue
+    assert f'| {tables.fmt_p(p)} (' in row and f'| {tables.fmt_p(p_rank)} (' in row, row
+    assert '| 21/21 |' in row
 
 
 def test_the_factorial_has_its_six_contrasts(loaded):
