@@ -23,9 +23,16 @@ One run measures, on `roll` with sensing `force`, one torch thread:
   training loop alone;
   end-to-end rows: `run_experiment.py` in a fresh process on 1 worker and on 2,
   against the visited-state ceiling; stable-baselines3 PPO on the same runs (if
-  installed); raw physics in 2 processes against 1 alone; the paper's full study
-  (3.3e8 samples) projected from the 2-worker sweep's CPU time per sample on every
-  core, beside its physics-only bound (the visited-state ceiling on every core).
+  installed); raw physics in 2 processes against 1 alone, right before and right
+  after the 2-worker sweep; the paper's full study (3.3e8 samples) projected from
+  the 2-worker sweep's CPU time per sample on every core, beside its physics-only
+  bound.
+
+Two workers are held to the ceiling physics alone reaches in 2 processes on this
+machine: the visited-state ceiling times the measured 2-process scaling (the mean
+of the two measurements), halved per worker; the study's bound is the same
+ceiling on the whole machine. The figures against perfect scaling (the ceiling
+on every core) are printed beside them.
 
 Clocks: CPU time of this thread (env rows, ceilings), of this process (learner
 rows) or of the child processes (end-to-end rows); it leaves out what other
@@ -135,25 +142,32 @@ def table(r):
       cpu, wall = r[f'ppo_{key}_cpu_sps'], r[f'ppo_{key}_sps']
       _row(rows, label, f'{cpu:,.0f}/s', f'{cpu / ceiling:.2f}', '',
            f'CPU time, ratio to the {against} ceiling; wall {wall:,.0f}/s')
+  scaling = two_process_scaling(r)
   for workers in (1, 2):
     s = r.get(f'sweep_{workers}w')
     if not s:
       continue
-    ratio = s['cpu_sps'] / ceiling  # samples per CPU second: per core
-    note = (f"ratio per core to the {against} ceiling: {_met(ratio >= TARGETS['sweep_ratio'])}"
-            f"; wall {s['sps']:,.0f}/s ({s['sps'] / workers / ceiling:.2f} per worker); "
-            f"steal {s['steal']:.0%}, other processes {s['others']:.0%} of the CPUs")
+    per_core = s['cpu_sps'] / ceiling  # samples per CPU second: per core
+    ratio = per_worker_ratio(s['cpu_sps'], ceiling, workers, scaling)
+    against_w = (f'the {against} ceiling x {scaling / 2:.2f}' if workers == 2 and scaling
+                 else f'the {against} ceiling')
+    note = (f"ratio per worker to {against_w}: {_met(ratio >= TARGETS['sweep_ratio'])}"
+            f"; wall {s['sps']:,.0f}/s; steal {s['steal']:.0%}, other processes "
+            f"{s['others']:.0%} of the CPUs")
     if workers == 2:
-      note = f"{s['sps'] / r['sweep_1w']['sps']:.2f}x 1 worker in wall time; " + note
+      note = (f"{s['sps'] / r['sweep_1w']['sps']:.2f}x 1 worker in wall time; "
+              f"{per_core:.2f} per core against perfect scaling; " + note)
     _row(rows, f"sweep end to end, {workers} worker{'s' * (workers > 1)}, "
          f"{s['runs']} runs x {s['steps']:,}", f"{s['cpu_sps']:,.0f}/s", f'{ratio:.2f}',
-         f">= {TARGETS['sweep_ratio']} per core", note)
-  scale = r.get('physics_scaling')
-  if scale:
-    _row(rows, 'raw physics, 2 processes vs 1', f"{scale['scaling']:.2f}x", '', '',
-         f"this machine's own ceiling for 2 workers (no Python of ours timed); wall "
-         f"{scale['one_sps']:,.0f} steps/s alone, {scale['two_sps']:,.0f}/s in 2 processes; "
-         f"CPUs busy {scale['busy']:.0%}, steal {scale['steal']:.0%}")
+         f">= {TARGETS['sweep_ratio']} per worker", note)
+  for key, when in (('physics_scaling_before', 'before'), ('physics_scaling', 'after')):
+    scale = r.get(key)
+    if scale:
+      _row(rows, f'raw physics, 2 processes vs 1, {when} the 2-worker sweep',
+           f"{scale['scaling']:.2f}x", '', '',
+           f"this machine's own ceiling for 2 workers (no Python of ours timed); wall "
+           f"{scale['one_sps']:,.0f} steps/s alone, {scale['two_sps']:,.0f}/s in 2 "
+           f"processes; CPUs busy {scale['busy']:.0%}, steal {scale['steal']:.0%}")
   if r.get('sb3') and 'sweep_1w' in r:
     sb3, ours = r['sb3'], r['sweep_1w']
     factor, wall_factor = ours['cpu_sps'] / sb3['cpu_sps'], ours['sps'] / sb3['sps']
@@ -169,17 +183,45 @@ def table(r):
     cores = os.cpu_count()
     sweep = r.get('sweep_2w') or r['sweep_1w']
     workers = 2 if 'sweep_2w' in r else 1
-    # CPU time per sample of `workers` workers running at once, on every core.
-    projected = STUDY_SAMPLES / (sweep['cpu_sps'] * cores) / 3600
-    bound = STUDY_SAMPLES / (ceiling * cores) / 3600
+    machine = scaling if workers == 2 and scaling and cores == 2 else None
+    projected, bound, perfect = study_hours(sweep['cpu_sps'], ceiling, cores, machine)
     _row(rows, 'paper study (3.3e8 samples), projected', f'{projected:.1f} h',
          f'{projected / bound:.2f}', f"<= {TARGETS['study_over_bound']}x the bound",
          f'the {workers}-worker sweep\'s CPU time per sample on {cores} cores; ratio to the '
-         f"bound: {_met(projected / bound <= TARGETS['study_over_bound'])}; from its wall "
+         f"bound: {_met(projected / bound <= TARGETS['study_over_bound'])}; "
+         f"{projected / perfect:.2f}x the bound of perfect scaling; from its wall "
          f"rate {STUDY_SAMPLES / sweep['sps'] / 3600 * (workers / cores):.1f} h")
+    how = (f'x {machine:.2f} (the measured 2-process scaling)' if machine
+           else f'on {cores} cores (perfect scaling)')
     _row(rows, 'paper study, physics-only bound', f'{bound:.1f} h', '', '',
-         f"the {against} ceiling on {cores} cores; roll's states stand for Task 2's")
+         f"the {against} ceiling {how}; {perfect:.1f} h with perfect scaling; roll's "
+         "states stand for Task 2's")
   return rows
+
+
+def per_worker_ratio(cpu_sps, ceiling, workers, scaling):
+  """A sweep's training samples per CPU second against one worker's physics ceiling:
+  `ceiling` alone, `ceiling * scaling / 2` for each of 2 workers (`scaling`: what raw
+  physics in 2 processes reaches against 1; None: perfect scaling)."""
+  if workers == 2 and scaling:
+    return cpu_sps / (ceiling * scaling / 2)
+  return cpu_sps / ceiling
+
+
+def study_hours(cpu_sps, ceiling, cores, scaling):
+  """(projected, bound, perfect-scaling bound) hours of the paper's study: the
+  sweep's CPU time per sample on every core; the ceiling times `scaling` (None: on
+  every core, which is also the third figure)."""
+  projected = STUDY_SAMPLES / (cpu_sps * cores) / 3600
+  perfect = STUDY_SAMPLES / (ceiling * cores) / 3600
+  bound = perfect if scaling is None else STUDY_SAMPLES / (ceiling * scaling) / 3600
+  return projected, bound, perfect
+
+
+def two_process_scaling(r):
+  """The mean of the 2-process physics scalings measured around the 2-worker sweep."""
+  found = [r[k]['scaling'] for k in ('physics_scaling_before', 'physics_scaling') if r.get(k)]
+  return sum(found) / len(found) if found else None
 
 
 def print_table(r):
@@ -197,7 +239,7 @@ def print_table(r):
   print('value, ratio and target in CPU time (thread, process or child processes); '
         'the note gives wall time. ratio: env rows to raw physics of the same state '
         '(medians over 50-step chunks); training rows to the visited-state ceiling, '
-        'per core.')
+        'per worker (2 workers: times the measured 2-process physics scaling, halved).')
 
 
 SIZES = {  # --quick, and the default study's runs: 1e5 samples, groups of 5, 10 eval episodes
@@ -265,6 +307,7 @@ def main():
     del recorder
     r['sweep_1w'] = throughput_runs.sweep_row(1, args.sweep_runs, args.sweep_steps,
                                               args.eval_episodes)
+    r['physics_scaling_before'] = throughput_runs.physics_scaling_row(script, scaling_steps)
     r['sweep_2w'] = throughput_runs.sweep_row(2, 2 * args.sweep_runs, args.sweep_steps,
                                               args.eval_episodes)
     r['physics_scaling'] = throughput_runs.physics_scaling_row(script, scaling_steps)
