@@ -162,11 +162,11 @@ class Agent:
 class BatchedPolicy:
   """Deterministic actions of N trained agents from one batched forward.
 
-  The agents' parameter rows are stacked into (N, in, out) layers and applied with
-  the same ``torch.baddbmm`` kernels as training acts with, so member i's action
-  is ``agents[i].act(observation, deterministic=True)`` up to the rounding of the
-  batched kernels (identical to N=1 on some CPUs, ~1e-7 apart on others; see
-  ``agents.ppo``'s module docstring). Observations are flattened and normalised per
+  The agents' parameter rows are stacked into (N, in, out) layers and applied by
+  the forward training acts with (``networks.PolicyForward``: numpy, one matrix
+  product per member), so member i's action is ``agents[i].act(observation,
+  deterministic=True)`` up to the rounding of the matrix kernels (a group of one
+  exactly). Observations are flattened and normalised per
   member exactly as ``Agent.act`` does. The agents' current parameters are copied at
   construction: build a new one after changing them.
 

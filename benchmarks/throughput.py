@@ -28,7 +28,11 @@ One run measures, on `roll` with sensing `force`, one torch thread:
   the 2-worker sweep's CPU time per sample on every core, beside its physics-only
   bound.
 
-Two workers are held to the ceiling physics alone reaches in 2 processes on this
+The visited-state ceiling is measured again right after each sweep row, and each sweep
+is held to the mean of the two ceilings around it: the host's speed can move between
+rows minutes apart (on these VMs, by up to half), and a row whose two ceilings differ
+by more than 10% is printed but not judged. Two workers are held to the ceiling physics
+alone reaches in 2 processes on this
 machine: the visited-state ceiling times the measured 2-process scaling (the mean
 of the two measurements), halved per worker; the study's bound is the same
 ceiling on the whole machine. The figures against perfect scaling (the ceiling
@@ -147,11 +151,18 @@ def table(r):
     s = r.get(f'sweep_{workers}w')
     if not s:
       continue
-    per_core = s['cpu_sps'] / ceiling  # samples per CPU second: per core
-    ratio = per_worker_ratio(s['cpu_sps'], ceiling, workers, scaling)
+    around, spread = sweep_ceiling(r, workers)
+    c = around or ceiling
+    per_core = s['cpu_sps'] / c  # samples per CPU second: per core
+    ratio = per_worker_ratio(s['cpu_sps'], c, workers, scaling)
     against_w = (f'the {against} ceiling x {scaling / 2:.2f}' if workers == 2 and scaling
                  else f'the {against} ceiling')
-    note = (f"ratio per worker to {against_w}: {_met(ratio >= TARGETS['sweep_ratio'])}"
+    steady = spread is None or spread <= MAX_CEILING_SPREAD
+    verdict = (_met(ratio >= TARGETS['sweep_ratio']) if steady else
+               f'not judged: the ceiling moved {spread:.0%} around this row')
+    measured = (f'; ceiling {around:,.0f} control steps/s, the mean of the two around '
+                f'this row ({spread:.0%} apart)' if around else '')
+    note = (f"ratio per worker to {against_w}: {verdict}{measured}"
             f"; wall {s['sps']:,.0f}/s; steal {s['steal']:.0%}, other processes "
             f"{s['others']:.0%} of the CPUs")
     if workers == 2:
@@ -160,6 +171,13 @@ def table(r):
     _row(rows, f"sweep end to end, {workers} worker{'s' * (workers > 1)}, "
          f"{s['runs']} runs x {s['steps']:,}", f"{s['cpu_sps']:,.0f}/s", f'{ratio:.2f}',
          f">= {TARGETS['sweep_ratio']} per worker", note)
+  for key, when in (('visited_after_1w', 'the 1-worker'), ('visited_after_2w', 'the 2-worker')):
+    v = r.get(key)
+    if v:
+      _row(rows, f'visited-state ceiling again, right after {when} sweep',
+           f"{v['us']:.0f} µs", f"{v['sps'] / ceiling:.2f}", '',
+           f"{v['sps']:,.0f} control steps/s; ratio to the first measurement; wall "
+           f"{v['wall_us']:.0f} µs")
   for key, when in (('physics_scaling_before', 'before'), ('physics_scaling', 'after')):
     scale = r.get(key)
     if scale:
@@ -184,7 +202,8 @@ def table(r):
     sweep = r.get('sweep_2w') or r['sweep_1w']
     workers = 2 if 'sweep_2w' in r else 1
     machine = scaling if workers == 2 and scaling and cores == 2 else None
-    projected, bound, perfect = study_hours(sweep['cpu_sps'], ceiling, cores, machine)
+    projected, bound, perfect = study_hours(
+        sweep['cpu_sps'], sweep_ceiling(r, workers)[0] or ceiling, cores, machine)
     _row(rows, 'paper study (3.3e8 samples), projected', f'{projected:.1f} h',
          f'{projected / bound:.2f}', f"<= {TARGETS['study_over_bound']}x the bound",
          f'the {workers}-worker sweep\'s CPU time per sample on {cores} cores; ratio to the '
@@ -216,6 +235,19 @@ def study_hours(cpu_sps, ceiling, cores, scaling):
   perfect = STUDY_SAMPLES / (ceiling * cores) / 3600
   bound = perfect if scaling is None else STUDY_SAMPLES / (ceiling * scaling) / 3600
   return projected, bound, perfect
+
+
+MAX_CEILING_SPREAD = 0.10  # a sweep row is judged only if its two ceilings agree this well
+
+
+def sweep_ceiling(r, workers):
+  """(mean, relative spread) of the visited-state ceilings measured right before and
+  right after the `workers`-worker sweep row, or (None, None) without them."""
+  keys = {1: ('visited', 'visited_after_1w'), 2: ('visited_after_1w', 'visited_after_2w')}
+  found = [r[k]['sps'] for k in keys[workers] if r.get(k)]
+  if len(found) < 2:
+    return None, None
+  return sum(found) / 2, abs(found[0] - found[1]) / min(found)
 
 
 def two_process_scaling(r):
@@ -303,14 +335,18 @@ def main():
   if not args.skip_end_to_end:
     r['group'], recorder = throughput_runs.group_row(args.sweep_runs, args.sweep_steps,
                                                      args.eval_episodes)
+    # The ceiling again right after each sweep row: the host's speed can move between
+    # rows minutes apart, and each sweep is held to the ceilings measured around it.
     r['visited'] = throughput_runs.visited_ceiling(recorder, args.repeats)
-    del recorder
     r['sweep_1w'] = throughput_runs.sweep_row(1, args.sweep_runs, args.sweep_steps,
                                               args.eval_episodes)
+    r['visited_after_1w'] = throughput_runs.visited_ceiling(recorder, args.repeats)
     r['physics_scaling_before'] = throughput_runs.physics_scaling_row(script, scaling_steps)
     r['sweep_2w'] = throughput_runs.sweep_row(2, 2 * args.sweep_runs, args.sweep_steps,
                                               args.eval_episodes)
     r['physics_scaling'] = throughput_runs.physics_scaling_row(script, scaling_steps)
+    r['visited_after_2w'] = throughput_runs.visited_ceiling(recorder, args.repeats)
+    del recorder
     r['sb3'] = throughput_runs.sb3_row(script, args.sb3_runs, args.sb3_steps,
                                        args.eval_episodes)
   print_table(r)

@@ -27,3 +27,13 @@ def test_the_scaling_is_the_mean_of_the_measurements_around_the_sweep():
   assert throughput.two_process_scaling(r) == pytest.approx(1.4)
   assert throughput.two_process_scaling({'physics_scaling': {'scaling': 1.6}}) == 1.6
   assert throughput.two_process_scaling({}) is None
+
+
+def test_each_sweep_is_held_to_the_ceilings_measured_around_it():
+  r = {'visited': {'sps': 5000.0}, 'visited_after_1w': {'sps': 5500.0},
+       'visited_after_2w': {'sps': 6050.0}}
+  mean, spread = throughput.sweep_ceiling(r, 1)
+  assert mean == pytest.approx(5250.0) and spread == pytest.approx(0.1)
+  mean, spread = throughput.sweep_ceiling(r, 2)
+  assert mean == pytest.approx(5775.0) and spread == pytest.approx(0.1)
+  assert throughput.sweep_ceiling({'visited': {'sps': 5000.0}}, 1) == (None, None)
