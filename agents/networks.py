@@ -160,9 +160,8 @@ class PolicyForward:
   the optimiser's in-place updates), 12 µs a call for 5 members against 23 µs for
   torch's ``baddbmm`` on the same buffers, and less code run between the members'
   physics steps. Not ``policy_mean``'s numbers bit for bit (another matrix kernel;
-  they agree to float32 rounding); each member's mean depends on its own row alone
-  (one product per member), so on the same machine a member acts the same in any
-  group.
+  they agree to float32 rounding). Each member's mean is computed from its own row
+  alone, one matrix product per member, so members do not mix.
   """
 
   def __init__(self, pi_layers, n: int, obs_dim: int, act_dim: int):

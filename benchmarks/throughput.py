@@ -31,12 +31,12 @@ One run measures, on `roll` with sensing `force`, one torch thread:
 The visited-state ceiling is measured again right after each sweep row, and each sweep
 is held to the mean of the two ceilings around it: the host's speed can move between
 rows minutes apart (on these VMs, by up to half), and a row whose two ceilings differ
-by more than 10% is printed but not judged. Two workers are held to the ceiling physics
-alone reaches in 2 processes on this
-machine: the visited-state ceiling times the measured 2-process scaling (the mean
-of the two measurements), halved per worker; the study's bound is the same
-ceiling on the whole machine. The figures against perfect scaling (the ceiling
-on every core) are printed beside them.
+so far that the target holds against one and not the other is printed but not judged.
+Two workers are held to the ceiling physics
+alone reaches in 2 processes on this machine: the visited-state ceiling times the
+measured 2-process scaling (the mean of the two measurements), halved per worker; the
+study's bound is the same ceiling on the whole machine. The figures against perfect
+scaling (the ceiling on every core) are printed beside them.
 
 Clocks: CPU time of this thread (env rows, ceilings), of this process (learner
 rows) or of the child processes (end-to-end rows); it leaves out what other
@@ -151,17 +151,16 @@ def table(r):
     s = r.get(f'sweep_{workers}w')
     if not s:
       continue
-    around, spread = sweep_ceiling(r, workers)
-    c = around or ceiling
+    around = sweep_ceilings(r, workers) or [ceiling]
+    c = sum(around) / len(around)
     per_core = s['cpu_sps'] / c  # samples per CPU second: per core
     ratio = per_worker_ratio(s['cpu_sps'], c, workers, scaling)
     against_w = (f'the {against} ceiling x {scaling / 2:.2f}' if workers == 2 and scaling
                  else f'the {against} ceiling')
-    steady = spread is None or spread <= MAX_CEILING_SPREAD
-    verdict = (_met(ratio >= TARGETS['sweep_ratio']) if steady else
-               f'not judged: the ceiling moved {spread:.0%} around this row')
-    measured = (f'; ceiling {around:,.0f} control steps/s, the mean of the two around '
-                f'this row ({spread:.0%} apart)' if around else '')
+    verdict = _judged([per_worker_ratio(s['cpu_sps'], x, workers, scaling)
+                       >= TARGETS['sweep_ratio'] for x in around])
+    measured = (f'; ceiling {c:,.0f} control steps/s, the mean of {around[0]:,.0f} and '
+                f'{around[1]:,.0f} measured around this row' if len(around) == 2 else '')
     note = (f"ratio per worker to {against_w}: {verdict}{measured}"
             f"; wall {s['sps']:,.0f}/s; steal {s['steal']:.0%}, other processes "
             f"{s['others']:.0%} of the CPUs")
@@ -202,12 +201,16 @@ def table(r):
     sweep = r.get('sweep_2w') or r['sweep_1w']
     workers = 2 if 'sweep_2w' in r else 1
     machine = scaling if workers == 2 and scaling and cores == 2 else None
-    projected, bound, perfect = study_hours(
-        sweep['cpu_sps'], sweep_ceiling(r, workers)[0] or ceiling, cores, machine)
+    around = sweep_ceilings(r, workers) or [ceiling]
+    projected, bound, perfect = study_hours(sweep['cpu_sps'], sum(around) / len(around),
+                                            cores, machine)
+    verdict = _judged([(lambda h: h[0] / h[1])(study_hours(sweep['cpu_sps'], x, cores,
+                                                           machine))
+                       <= TARGETS['study_over_bound'] for x in around])
     _row(rows, 'paper study (3.3e8 samples), projected', f'{projected:.1f} h',
          f'{projected / bound:.2f}', f"<= {TARGETS['study_over_bound']}x the bound",
          f'the {workers}-worker sweep\'s CPU time per sample on {cores} cores; ratio to the '
-         f"bound: {_met(projected / bound <= TARGETS['study_over_bound'])}; "
+         f"bound: {verdict}; "
          f"{projected / perfect:.2f}x the bound of perfect scaling; from its wall "
          f"rate {STUDY_SAMPLES / sweep['sps'] / 3600 * (workers / cores):.1f} h")
     how = (f'x {machine:.2f} (the measured 2-process scaling)' if machine
@@ -237,17 +240,22 @@ def study_hours(cpu_sps, ceiling, cores, scaling):
   return projected, bound, perfect
 
 
-MAX_CEILING_SPREAD = 0.10  # a sweep row is judged only if its two ceilings agree this well
-
-
-def sweep_ceiling(r, workers):
-  """(mean, relative spread) of the visited-state ceilings measured right before and
-  right after the `workers`-worker sweep row, or (None, None) without them."""
+def sweep_ceilings(r, workers):
+  """The visited-state ceilings (control steps per CPU second) measured right before
+  and right after the `workers`-worker sweep row, or [] without both."""
   keys = {1: ('visited', 'visited_after_1w'), 2: ('visited_after_1w', 'visited_after_2w')}
   found = [r[k]['sps'] for k in keys[workers] if r.get(k)]
-  if len(found) < 2:
-    return None, None
-  return sum(found) / 2, abs(found[0] - found[1]) / min(found)
+  return found if len(found) == 2 else []
+
+
+def _judged(oks):
+  """'met' / 'NOT met' when the target holds / fails against every ceiling measured
+  around the row; otherwise the host's speed moved too much to tell."""
+  if all(oks):
+    return 'met'
+  if not any(oks):
+    return 'NOT met'
+  return 'not judged: met against one ceiling measured around it, not the other'
 
 
 def two_process_scaling(r):

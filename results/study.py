@@ -25,6 +25,7 @@ import numpy as np
 
 from experiment import cli
 from experiment import layout
+from experiment import provenance
 import hand_suite
 from results import claims
 from results import comparisons
@@ -315,7 +316,7 @@ def _preset_section(loaded: Dict[str, Loaded]) -> List[str]:
 def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
   lines = ['## The sweeps', '',
            '| sweep | preset | samples per run | finished runs per level (planned) | '
-           'machine | wall time, training samples/s (per sweep command) |',
+           'machine, numerics | wall time, training samples/s (per sweep command) |',
            '|---|---|---:|---|---|---|']
   for sweep in DESIGN:
     l = loaded.get(sweep.directory)
@@ -335,6 +336,7 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
     m = l.manifest or {}
     cpu = m.get('cpu') or {}
     machine = f'{cpu.get("model", "?")} ({cpu.get("isa_level", "?")})' if cpu else '?'
+    machine += f', {(m.get("config") or {}).get("numerics", provenance.FIRST_NUMERICS)}'
     timings, unrecorded = [], 0
     for h in m.get('history', []):
       if h.get('wall_time_s') and h.get('training_samples'):
@@ -352,8 +354,10 @@ def _sweeps_section(loaded: Dict[str, Loaded]) -> List[str]:
                   'manifest.json history when it ends; sweeps run before that was '
                   'recorded say "not recorded" (docs/results.md gives their times).', '',
                   'The sweeps\' commands, in the order above (a sweep resumes where it '
-                  'stopped, so its command also continues it; each directory\'s '
-                  'manifest.json records the commands that ran in it):', '', '```bash',
+                  'stopped, so its command also continues it, on code of the sweep\'s '
+                  'numerics version, which docs/experiments.md maps to commits; each '
+                  'directory\'s manifest.json records the commands that ran in it):', '',
+                  '```bash',
                   *(sweep.command() for sweep in DESIGN),
                   'python -m results.study', '```', '',
                   'Then `python -m results.analyze --results_dir=<sweep> --trim=authors` '

@@ -786,12 +786,15 @@ def test_sweep_summary_says_when_the_tests_disagree():
                                                                      [both])
 
 
-def test_each_committed_sweep_is_what_its_command_in_the_report_makes():
+def test_each_committed_sweep_is_what_its_command_in_the_report_makes(monkeypatch):
   """The study's commands (`Sweep.command`) are accepted by their committed directories
-  and plan exactly their conditions, levels and runs: running one adds nothing new."""
+  on code of each sweep's numerics version, and plan exactly their conditions, levels
+  and runs: running one adds nothing new. Code of another version is refused."""
   import shlex  # pylint: disable=g-import-not-at-top
   from experiment import manifest  # pylint: disable=g-import-not-at-top
+  from experiment import provenance  # pylint: disable=g-import-not-at-top
   from results import study  # pylint: disable=g-import-not-at-top
+  current = provenance.NUMERICS
   names = {'task': 'tasks'}   # run_experiment's flags -> make_config's arguments
   checked = 0
   for sweep in study.DESIGN:
@@ -804,6 +807,13 @@ def test_each_committed_sweep_is_what_its_command_in_the_report_makes():
     for key in ('num_runs', 'total_steps'):
       flags[key] = int(flags[key])
     cfg = config_lib.make_config(**{names.get(k, k): v for k, v in flags.items()})
+    version = manifest.read(directory).identity['numerics']
+    if version != current:
+      monkeypatch.setattr(provenance, 'NUMERICS', current)
+      with pytest.raises(config_lib.SweepError,
+                         match=f'numerics: existing {version}, requested {current}'):
+        manifest.check(cfg)
+    monkeypatch.setattr(provenance, 'NUMERICS', version)
     recorded = manifest.check(cfg)   # raises, naming each field, on another experiment
     assert recorded is not None, directory
     have = recorded.identity

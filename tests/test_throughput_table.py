@@ -32,8 +32,10 @@ def test_the_scaling_is_the_mean_of_the_measurements_around_the_sweep():
 def test_each_sweep_is_held_to_the_ceilings_measured_around_it():
   r = {'visited': {'sps': 5000.0}, 'visited_after_1w': {'sps': 5500.0},
        'visited_after_2w': {'sps': 6050.0}}
-  mean, spread = throughput.sweep_ceiling(r, 1)
-  assert mean == pytest.approx(5250.0) and spread == pytest.approx(0.1)
-  mean, spread = throughput.sweep_ceiling(r, 2)
-  assert mean == pytest.approx(5775.0) and spread == pytest.approx(0.1)
-  assert throughput.sweep_ceiling({'visited': {'sps': 5000.0}}, 1) == (None, None)
+  assert throughput.sweep_ceilings(r, 1) == [5000.0, 5500.0]
+  assert throughput.sweep_ceilings(r, 2) == [5500.0, 6050.0]
+  assert throughput.sweep_ceilings({'visited': {'sps': 5000.0}}, 1) == []
+  # A verdict needs every ceiling around the row to agree.
+  assert throughput._judged([True, True]) == 'met'  # pylint: disable=protected-access
+  assert throughput._judged([False, False]) == 'NOT met'  # pylint: disable=protected-access
+  assert throughput._judged([True, False]).startswith('not judged')  # pylint: disable=protected-access
