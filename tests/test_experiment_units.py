@@ -48,9 +48,12 @@ def tree_digest(root):
 
 
 @pytest.fixture
-def reference_copy(tmp_path):
+def reference_copy(tmp_path, monkeypatch):
+  """A copy of the committed first-round sweep, and the code's numerics version set to
+  its (version 1): these tests resume it as code of that version would."""
   out = str(tmp_path / 'task1')
   shutil.copytree(REFERENCE, out)
+  monkeypatch.setattr(provenance, 'NUMERICS', manifest.read(out).identity['numerics'])
   return out
 
 
