@@ -60,7 +60,7 @@ SWEEPS = (
     Sweep('roll_numerics2', 'numerics 2 (the acting forward in numpy): `roll` none and '
           'force, the seeds of the reference runs 0–20', ('none', 'force'), 21, 100_000),
 )
-NUMERICS_CHECKS = (('roll_numerics2', 2, 'roll'),)  # (sweep, its numerics, reference sweep)
+NUMERICS_CHECKS = (('roll_numerics2', 'roll'),)  # (sweep of a new version, reference sweep)
 
 FACTORS = (('palm_motor', ('live', 'none', 'dead')), ('ball_z_damping_ratio', ('1', '2.5')))
 # Factorial contrasts: (a cell, b cell, what a - b isolates); a cell is (motor, ratio).
@@ -415,11 +415,13 @@ def numerics_section(loaded: Dict[str, Loaded]) -> List[str]:
            'a difference the sample could miss.', '',
            '| version | level | new − reference, rad/s [95% CI (Student)] | Student p '
            '(Holm) | Mann–Whitney p (Holm) | N | call |', '|---|---|---:|---:|---:|---:|---|']
-  for directory, version, against in NUMERICS_CHECKS:
+  sizes = []
+  for directory, against in NUMERICS_CHECKS:
     new, ref = loaded.get(directory), loaded.get(against)
     if new is None or ref is None:
-      lines.append(f'| {version} | not run yet | | | | | |')
+      lines.append(f'| `{directory}` | not run yet | | | | | |')
       continue
+    version = ((new.manifest or {}).get('config') or {}).get('numerics')
     cond_new, cond_ref = main_condition(new), main_condition(ref)
     comps = []
     for k in new.sweep.levels:
@@ -428,6 +430,7 @@ def numerics_section(loaded: Dict[str, Loaded]) -> List[str]:
       y = np.array([v for v, n in zip(cond_ref.values[MEASURE][k], cond_ref.run_names[k])
                     if n in names])
       comps.append(compare_samples(x, y, cond_new.timing, k, k))
+      sizes += [len(x), len(y)]
     holm(comps)
     for c in comps:
       call = ('too few runs' if c.too_small else
@@ -437,8 +440,9 @@ def numerics_section(loaded: Dict[str, Loaded]) -> List[str]:
                    f'{tables.fmt(c.hi_rad_s)}] | {tables.fmt_p(c.p)} '
                    f'({tables.fmt_p(c.p_holm)}) | {tables.fmt_p(c.p_rank)} '
                    f'({tables.fmt_p(c.p_rank_holm)}) | {c.n_a}/{c.n_b} | {call} |')
-  return lines + ['', '21 runs per level is a small sample: it rules out only differences '
-                  'as large as its interval.', '']
+  small = (f'{min(sizes)} runs per level is a small sample: it rules out only '
+           'differences as large as its interval.' if sizes else '')
+  return lines + ['', small, ''] if small else lines + ['']
 
 
 def sections(loaded: Dict[str, Loaded]) -> List[str]:
