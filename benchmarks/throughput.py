@@ -204,9 +204,8 @@ def table(r):
     around = sweep_ceilings(r, workers) or [ceiling]
     projected, bound, perfect = study_hours(sweep['cpu_sps'], sum(around) / len(around),
                                             cores, machine)
-    verdict = _judged([(lambda h: h[0] / h[1])(study_hours(sweep['cpu_sps'], x, cores,
-                                                           machine))
-                       <= TARGETS['study_over_bound'] for x in around])
+    over = [study_hours(sweep['cpu_sps'], x, cores, machine) for x in around]
+    verdict = _judged([h[0] / h[1] <= TARGETS['study_over_bound'] for h in over])
     _row(rows, 'paper study (3.3e8 samples), projected', f'{projected:.1f} h',
          f'{projected / bound:.2f}', f"<= {TARGETS['study_over_bound']}x the bound",
          f'the {workers}-worker sweep\'s CPU time per sample on {cores} cores; ratio to the '

@@ -202,6 +202,21 @@ def q1_section(loaded: Dict[str, Loaded]) -> List[str]:
   return lines
 
 
+def _test_cells(c: Comparison) -> str:
+  """A table row's 'rad/s [CI] | Student p (Holm) | Mann–Whitney p (Holm) | N' cells."""
+  return (f'{signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, {tables.fmt(c.hi_rad_s)}] | '
+          f'{tables.fmt_p(c.p)} ({tables.fmt_p(c.p_holm)}) | {tables.fmt_p(c.p_rank)} '
+          f'({tables.fmt_p(c.p_rank_holm)}) | {c.n_a}/{c.n_b}')
+
+
+def _row_call(c: Comparison, higher: str, lower: str) -> str:
+  """A table row's call: `higher` / `lower` when both tests agree on a sign."""
+  if c.too_small:
+    return 'too few runs'
+  return {'+': higher, '−': lower, '0': 'no difference called',
+          '?': 'tests disagree'}[c.call()]
+
+
 def _call_text(c: Comparison) -> str:
   if c.too_small:
     return f'too few runs for a call, below {tables.MIN_RUNS} per level'
@@ -346,14 +361,9 @@ def q3_section(loaded: Dict[str, Loaded]) -> List[str]:
             'Mann–Whitney p (Holm) | N | call |', '|---|---|---:|---:|---:|---:|---|']
   carried = []
   for what, c in steps:
-    call = ('too few runs' if c.too_small else
-            {'+': 'carries part', '−': 'lowers it', '0': 'no difference called',
-             '?': 'tests disagree'}[c.call()])
+    call = _row_call(c, 'carries part', 'lowers it')
     carried += [f'{what} ({c.a})'] if call == 'carries part' else []
-    lines.append(f'| {what} | {c.a} − {c.b} | {signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
-                 f'{tables.fmt(c.hi_rad_s)}] | {tables.fmt_p(c.p)} ({tables.fmt_p(c.p_holm)}) '
-                 f'| {tables.fmt_p(c.p_rank)} ({tables.fmt_p(c.p_rank_holm)}) | '
-                 f'{c.n_a}/{c.n_b} | {call} |')
+    lines.append(f'| {what} | {c.a} − {c.b} | {_test_cells(c)} | {call} |')
   lines += ['', 'Carrying part of the benefit: ' + (', '.join(carried) if carried else
                                                      'no step singled out at this N') + '.']
   l = loaded.get('roll_retrained')
@@ -433,13 +443,8 @@ def numerics_section(loaded: Dict[str, Loaded]) -> List[str]:
       sizes += [len(x), len(y)]
     holm(comps)
     for c in comps:
-      call = ('too few runs' if c.too_small else
-              {'+': 'new higher', '−': 'new lower', '0': 'no difference called',
-               '?': 'tests disagree'}[c.call()])
-      lines.append(f'| {version} | {c.a} | {signed(c.rad_s)} [{tables.fmt(c.lo_rad_s)}, '
-                   f'{tables.fmt(c.hi_rad_s)}] | {tables.fmt_p(c.p)} '
-                   f'({tables.fmt_p(c.p_holm)}) | {tables.fmt_p(c.p_rank)} '
-                   f'({tables.fmt_p(c.p_rank_holm)}) | {c.n_a}/{c.n_b} | {call} |')
+      lines.append(f'| {version} | {c.a} | {_test_cells(c)} | '
+                   f'{_row_call(c, "new higher", "new lower")} |')
   small = (f'{min(sizes)} runs per level is a small sample: it rules out only '
            'differences as large as its interval.' if sizes else '')
   return lines + ['', small, ''] if small else lines + ['']

@@ -18,7 +18,6 @@ from results import measures
 from results import questions
 from results import stats
 from results import study
-from results import tables
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 REFERENCE = os.path.join(REPO, 'results', 'reference')
@@ -138,8 +137,12 @@ def test_the_numerics_check_compares_the_new_runs_with_the_reference_runs_of_the
     x = new.values[comparisons.MEASURE][k]
     p = scipy_stats.ttest_ind(x, y).pvalue
     p_rank = scipy_stats.mannwhitneyu(x, y, alternative='two-sided').pvalue
-    assert f'| {tables.fmt_p(p)} (' in row and f'| {tables.fmt_p(p_rank)} (' in row, row
-    assert '| 21/21 |' in row
+    cells = row.split(' | ')
+    # Printed to 3 significant figures; compared as numbers, not as digits that a
+    # last-bit difference between two code paths could round otherwise.
+    assert float(cells[3].split()[0]) == pytest.approx(p, rel=5e-3), row
+    assert float(cells[4].split()[0]) == pytest.approx(p_rank, rel=5e-3), row
+    assert cells[5] == '21/21', row
 
 
 def test_the_factorial_has_its_six_contrasts(loaded):
